@@ -18,7 +18,7 @@ from acquisition.export import recorded_config
 from acquisition.messages import Sequencer, common_header
 from acquisition.progress import Progress
 from acquisition.recorder_node import software_version
-from processing.beamform import VolumeGrid, bmode_db, das_beamform, rf_to_iq
+from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages
@@ -39,8 +39,7 @@ def beamform_halves(cfg: SessionConfig, halves: dict[str, np.ndarray], grid: Vol
     rf = np.empty((seq.n_tx, len(cfg.probe.elements), seq.n_samples), np.int16)
     for u in cfg.units:
         rf[:, cfg.probe.array_indices(u.elements)] = halves[u.name]
-    iq, fs_iq = rf_to_iq(rf, seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
-    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid)
+    return beamform_rf(rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid)
 
 
 def process_recording(src: Path, dst: Path, with_iq: bool = False) -> int:

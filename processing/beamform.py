@@ -17,11 +17,16 @@ element's IQ row stays in cache while its column is summed.
 
 Arrays: IQ [n_tx, n_el, n_iq] complex64 at ``t0_s + k / fs_iq_hz``; volumes [nx, ny, nz]
 (SPEC section 1: z fastest) on a :class:`VolumeGrid`.
+
+Backends: ``"cpu"`` (numba, below), ``"cuda"`` (CuPy raw kernel in
+:mod:`processing.beamform_cuda`, the optional ``gpu`` extra) and ``"auto"``, which takes
+the GPU when CuPy finds one. Both compute the same sums in float32.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numba as nb
 import numpy as np
@@ -31,6 +36,30 @@ from processing.fastmath import cis_turns
 
 DEFAULT_F_NUMBER = 1.0
 DEFAULT_DECIMATION = 4  # IQ at fs/4: 3.9 MHz holds the 3-cycle pulse's envelope (sigma_f 0.33 MHz) with margin
+
+
+BACKENDS = ("auto", "cpu", "cuda")
+
+
+@cache
+def cuda_available() -> bool:
+    """Whether the ``cuda`` backend can run here (CuPy installed and a device present)."""
+    try:
+        from processing import beamform_cuda
+    except ImportError:
+        return False
+    return beamform_cuda.available()
+
+
+def resolve_backend(backend: str) -> str:
+    """``"cpu"`` or ``"cuda"`` for a requested backend; ValueError when it cannot run."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "cuda" if cuda_available() else "cpu"
+    if backend == "cuda" and not cuda_available():
+        raise ValueError("backend: 'cuda' needs CuPy (pip install '.[gpu]') and an NVIDIA GPU; none found")
+    return backend
 
 
 @dataclass(frozen=True)
@@ -52,7 +81,7 @@ class VolumeGrid:
         return cls(tuple(b[0] for b in bounds), spacing, tuple(shape))
 
 
-def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: float, decimation: int = DEFAULT_DECIMATION) -> tuple[np.ndarray, float]:
+def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: float, decimation: int = DEFAULT_DECIMATION, backend: str = "cpu") -> tuple[np.ndarray, float]:
     """Quadrature demodulation and decimation, once per block.
 
     ``iq(t) = LPF{2 rf(t) exp(-j 2 pi f0 t)}`` with the absolute time t (so the phase
@@ -66,8 +95,13 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
 
     Returns
     -------
-    (complex64 [..., ceil(n_samples / decimation)], IQ rate in Hz).
+    (complex64 [..., ceil(n_samples / decimation)], IQ rate in Hz); with the ``cuda``
+    backend the IQ stays on the device (a CuPy array) for :func:`das_beamform`.
     """
+    if resolve_backend(backend) == "cuda":
+        from processing import beamform_cuda
+
+        return beamform_cuda.rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, decimation), fs_hz / decimation
     n = rf.shape[-1]
     t = t0_s + np.arange(n) / fs_hz
     mixer = (2.0 * np.exp(-2j * np.pi * center_frequency_hz * t)).astype(np.complex64)
@@ -155,8 +189,10 @@ def das_beamform(
     directions: np.ndarray,
     grid: VolumeGrid,
     f_number: float = DEFAULT_F_NUMBER,
+    backend: str = "auto",
 ) -> np.ndarray:
-    """Compounded IQ volume complex64 [nx, ny, nz] from IQ channel data [n_tx, n_el, n_iq].
+    """Compounded IQ volume complex64 [nx, ny, nz] (a host array) from IQ channel data
+    [n_tx, n_el, n_iq] (host or, for ``cuda``, device).
 
     ``f_number``: the receive aperture at depth z is a disc of diameter z / F around the
     voxel, tapered smoothly to its rim.
@@ -168,6 +204,11 @@ def das_beamform(
     xs, ys, zs = (np.ascontiguousarray(a, np.float64) for a in grid.axes())
     if zs.min() <= 0:
         raise ValueError("grid: every voxel must lie below the array (z > 0)")
+    if resolve_backend(backend) == "cuda":
+        from processing import beamform_cuda
+
+        return beamform_cuda.das(iq, element_pos_m, directions, xs, ys, zs, t0_s, fs_iq_hz, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number))
+    iq = np.asarray(iq)
     out_re = np.empty(grid.shape, np.float32)
     out_im = np.empty(grid.shape, np.float32)
     _das(
@@ -187,6 +228,25 @@ def das_beamform(
         out_im,
     )
     return (out_re + 1j * out_im).astype(np.complex64)
+
+
+def beamform_rf(
+    rf: np.ndarray,
+    fs_hz: float,
+    t0_s: float,
+    center_frequency_hz: float,
+    sound_speed_m_s: float,
+    element_pos_m: np.ndarray,
+    directions: np.ndarray,
+    grid: VolumeGrid,
+    f_number: float = DEFAULT_F_NUMBER,
+    backend: str = "auto",
+) -> np.ndarray:
+    """One block's RF [n_tx, n_el, n_samples] to its compounded IQ volume, demodulation and
+    delay-and-sum on the same backend (on a GPU the IQ never leaves the device)."""
+    backend = resolve_backend(backend)
+    iq, fs_iq = rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, backend=backend)
+    return das_beamform(iq, fs_iq, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend)
 
 
 def bmode_db(volume_iq: np.ndarray) -> np.ndarray:

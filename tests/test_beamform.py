@@ -9,10 +9,14 @@ import pytest
 from acquisition.config import builtin_config_path, load_config
 from drivers.settings import SimSettings
 from drivers.simulator import SessionPhysics
-from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
+from processing.beamform import VolumeGrid, cuda_available, das_beamform, resolve_backend, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
+
+
+# every backend that can run here; the cuda one skips cleanly without CuPy and a GPU
+BACKENDS = ["cpu", pytest.param("cuda", marks=(pytest.mark.gpu, pytest.mark.skipif(not cuda_available(), reason="no CUDA device (CuPy)")))]
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +36,8 @@ def channel_data(cfg, points, angles_rad=None):
     return iq, fs_iq, seq
 
 
-def beamform(cfg, iq, fs_iq, seq, grid, f_number=1.0):
-    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid, f_number)
+def beamform(cfg, iq, fs_iq, seq, grid, f_number=1.0, backend="cpu"):
+    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid, f_number, backend)
 
 
 def refined_peak(volume: np.ndarray, grid: VolumeGrid) -> np.ndarray:
@@ -57,11 +61,12 @@ def refined_peak(volume: np.ndarray, grid: VolumeGrid) -> np.ndarray:
     [(0.0, 0.0, 0.020), (0.003, -0.002, 0.015), (-0.004, 0.0035, 0.026), (0.0005, 0.001, 0.011), (0.006, 0.0, 0.018), (0.0, -0.006, 0.028)],
     ids=["on-axis", "off-axis", "deep-corner", "shallow", "edge-x", "edge-y-deep"],
 )
-def test_point_scatterers_come_out_within_a_tenth_of_a_wavelength(paper, point):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_point_scatterers_come_out_within_a_tenth_of_a_wavelength(paper, point, backend):
     iq, fs_iq, seq = channel_data(paper, [point])
     h = 0.4e-3
     grid = VolumeGrid.spanning((point[0] - h, point[0] + h), (point[1] - h, point[1] + h), (point[2] - h, point[2] + h), (21, 21, 41))
-    err = refined_peak(beamform(paper, iq, fs_iq, seq, grid), grid) - np.asarray(point)
+    err = refined_peak(beamform(paper, iq, fs_iq, seq, grid, backend=backend), grid) - np.asarray(point)
     assert np.all(np.abs(err) < WAVELENGTH / 10), f"error {err * 1e6} um"
 
 
@@ -86,14 +91,15 @@ def reference_das(iq, fs_iq, t0, f0, c, el, dirs, points, f_number):
     return out
 
 
-def test_fast_beamformer_matches_the_numpy_reference(paper):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fast_beamformer_matches_the_numpy_reference(paper, backend):
     rng = np.random.default_rng(4)
     iq_full, fs_iq, seq = channel_data(paper, [(0.001, 0.0, 0.016), (-0.002, 0.001, 0.02)])
     sel = rng.choice(512, 48, replace=False)
     iq = np.ascontiguousarray(iq_full[:, sel])
     el = paper.probe.element_positions()[sel]
     grid = VolumeGrid.spanning((-0.0025, 0.0015), (-0.0005, 0.0015), (0.015, 0.021), (3, 2, 5))
-    fast = das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), grid, 1.0)
+    fast = das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), grid, 1.0, backend)
     xs, ys, zs = grid.axes()
     pts = np.array([(x, y, z) for x in xs for y in ys for z in zs])
     ref = reference_das(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), pts, 1.0).reshape(grid.shape)
@@ -157,3 +163,13 @@ def test_nine_angle_compounding_lowers_side_lobes_against_one_angle(paper):
     single = sidelobe_energy([(0.0, 0.0)])
     compounded = sidelobe_energy(paper.sequence.angles_rad)
     assert compounded < 0.8 * single, (single, compounded)
+
+
+def test_backend_selection_names_what_is_wrong():
+    with pytest.raises(ValueError, match="backend: 'opencl' is not one of"):
+        resolve_backend("opencl")
+    assert resolve_backend("cpu") == "cpu"
+    assert resolve_backend("auto") == ("cuda" if cuda_available() else "cpu")
+    if not cuda_available():
+        with pytest.raises(ValueError, match="needs CuPy"):
+            resolve_backend("cuda")

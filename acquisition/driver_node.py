@@ -14,14 +14,13 @@ import threading
 import time
 from pathlib import Path
 
-import zenoh
 
 from acquisition import messages
 from acquisition.config import SessionConfig
 from acquisition.network import open_session
 from acquisition.node import Node
 from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
-from recordings import frame, topics
+from recordings import topics
 
 SLAVE_ARM_TIMEOUT_S = 30.0  # how long a master waits for its slave before giving up
 READ_TIMEOUT_S = 0.2
@@ -79,7 +78,7 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 driver.start()
             node.state = "running"
             code = _stream(driver, node, cfg, unit_settings.is_master, rendered, volumes, stop)
-            _drain(z, node, cfg.name, topics.rf(cfg.name, unit_name), stop)
+            node.wait_recorded([topics.rf(cfg.name, unit_name)], stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
             return code
         except (DeviceLost, UnitFault) as exc:
             node.state = "fault"
@@ -94,50 +93,6 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 queryable.undeclare()
             driver.close()
             node.close()
-
-
-def _drain(z: zenoh.Session, node: Node, session: str, rf_key: str, stop: threading.Event) -> None:
-    """Stay until every recorder has written this unit's last block.
-
-    Large frames travel through zenoh's shared memory, which dies with this process: a
-    sample still queued at a subscriber when the driver exits is lost. So the driver waits
-    for the recorders' status to show its last ``seq`` written (or for a stop signal, or,
-    with no recorder in the session, a short linger).
-    """
-    last_seq = node.seq.last(rf_key)
-    if last_seq is None:
-        return
-    written: dict[str, int] = {}
-    recorders: set[str] = set()
-
-    def on_status(sample):
-        try:
-            h = frame.decode(sample.payload.to_bytes()).header
-        except frame.FrameError:
-            return
-        if "written_seq:" + rf_key in h.get("counters", {}):
-            written[h["node"]] = h["counters"]["written_seq:" + rf_key]
-
-    def on_alive(sample):
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        (recorders.add if sample.kind == zenoh.SampleKind.PUT else recorders.discard)(name)
-
-    node.state = "draining"
-    node.publish_status(force=True)
-    subs = [z.declare_subscriber(topics.status(session, "recorder$*"), on_status), z.liveliness().declare_subscriber(topics.alive(session, "recorder$*"), on_alive, history=True)]
-    t0 = time.monotonic()
-    try:
-        while not stop.wait(0.05):
-            elapsed = time.monotonic() - t0
-            if recorders and all(written.get(r, -1) >= last_seq for r in recorders):
-                break
-            if (not recorders and elapsed > NO_RECORDER_LINGER_S) or elapsed > DRAIN_TIMEOUT_S:
-                break
-    finally:
-        for sub in subs:
-            sub.undeclare()
-        node.state = "stopped"
-        node.publish_status(force=True)
 
 
 def _start_master(driver: UnitDriver, node: Node, stop: threading.Event) -> None:

@@ -85,6 +85,51 @@ class Node:
         h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": dict(self.counters), "rates": dict(self.rates)}
         self.put(key, frame.encode(h))
 
+    def wait_recorded(self, keys: list[str], stop: threading.Event, linger_s: float, timeout_s: float) -> None:
+        """Stay until every recorder has written this node's last frame of each key.
+
+        Large frames travel through zenoh's shared memory, which dies with this process: a
+        sample still queued at a subscriber when the node exits is lost. So the node waits
+        for the recorders' status to show its last ``seq`` of each key written (or for a
+        stop signal, ``timeout_s``, or, with no recorder in the session, ``linger_s``).
+        """
+        last = {k: self.seq.last(k) for k in keys if self.seq.last(k) is not None}
+        if not last:
+            return
+        written: dict[tuple[str, str], int] = {}
+        recorders: set[str] = set()
+
+        def on_status(sample):
+            try:
+                h = frame.decode(sample.payload.to_bytes()).header
+            except frame.FrameError:
+                return
+            for k in last:
+                if "written_seq:" + k in h.get("counters", {}):
+                    written[(h["node"], k)] = h["counters"]["written_seq:" + k]
+
+        def on_alive(sample):
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            (recorders.add if sample.kind == zenoh.SampleKind.PUT else recorders.discard)(name)
+
+        self.state = "draining"
+        self.publish_status(force=True)
+        s = self.session_name
+        subs = [self.z.declare_subscriber(topics.status(s, "recorder$*"), on_status), self.z.liveliness().declare_subscriber(topics.alive(s, "recorder$*"), on_alive, history=True)]
+        t0 = time.monotonic()
+        try:
+            while not stop.wait(0.05):
+                elapsed = time.monotonic() - t0
+                if recorders and all(written.get((r, k), -1) >= seq for r in recorders for k, seq in last.items()):
+                    break
+                if (not recorders and elapsed > linger_s) or elapsed > timeout_s:
+                    break
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            self.state = "stopped"
+            self.publish_status(force=True)
+
     def close(self) -> None:
         """Say goodbye (final status), withdraw the liveliness token."""
         try:

@@ -1,0 +1,112 @@
+"""The SVD clutter filter on a synthetic ensemble: static speckle with slow drift, a weak
+moving point and noise, each synthesised independently so the truth is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from processing.clutter import casorati_spectrum, svd_clutter_filter, tissue_cutoff
+
+N_T = 32
+SHAPE = (24, 24, 80)
+TISSUE_RMS, BUBBLE_PEAK, NOISE_RMS = 1000.0, 30.0, 1.0  # tissue 30 dB over the point, 60 dB over noise
+TISSUE_RANK = 2  # a drifting amplitude and a slowly fading-in second pattern
+
+
+def complex_normal(rng, shape, rms):
+    return ((rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) * (rms / np.sqrt(2))).astype(np.complex64)
+
+
+def bubble_track() -> np.ndarray:
+    """Voxel position [N_T, 3] of the point: 2 voxels per frame in depth, drifting in x."""
+    t = np.arange(N_T)
+    return np.stack([10.3 + 0.25 * t, 11.6 + 0 * t, 9.4 + 2.0 * t], axis=1)
+
+
+def point_volume(centre) -> np.ndarray:
+    """Analytic PSF: a Gaussian envelope (sigma 1.5, 1.5, 3 voxels) on an axial carrier
+    whose phase follows the point's depth (wavelength 8 voxels, two-way), as a moving
+    scatterer's IQ does."""
+    x, y, z = np.meshgrid(*(np.arange(n) for n in SHAPE), indexing="ij")
+    env = np.exp(-0.5 * (((x - centre[0]) / 1.5) ** 2 + ((y - centre[1]) / 1.5) ** 2 + ((z - centre[2]) / 3.0) ** 2))
+    return (BUBBLE_PEAK * env * np.exp(2j * np.pi * 2 * (z - centre[2]) / 8.0)).astype(np.complex64)
+
+
+@pytest.fixture(scope="module")
+def ensemble():
+    rng = np.random.default_rng(11)
+    t = np.arange(N_T)[:, None, None, None]
+    tissue = complex_normal(rng, SHAPE, TISSUE_RMS) * (1 + 0.03 * np.sin(2 * np.pi * t / N_T)) + complex_normal(rng, SHAPE, TISSUE_RMS) * (0.05 * t / N_T)
+    bubble = np.stack([point_volume(c) for c in bubble_track()])
+    noise = complex_normal(rng, (N_T,) + SHAPE, NOISE_RMS)
+    return (tissue + bubble + noise).astype(np.complex64), tissue.astype(np.complex64)
+
+
+FAR_FROM_TRACK = (slice(None), slice(0, 3), slice(None), slice(None))  # x < 3: the point's PSF stays beyond x = 10 - 4.5 sigma
+
+
+def test_auto_cutoff_finds_the_tissue_rank(ensemble):
+    data, _ = ensemble
+    result = svd_clutter_filter(data)
+    assert (result.low, result.high) == (TISSUE_RANK, N_T)
+    assert result.singular_values.shape == (N_T,) and np.all(np.diff(result.singular_values) <= 0)
+
+
+def test_filter_removes_the_tissue_down_to_the_noise(ensemble):
+    data, tissue = ensemble
+    filtered = svd_clutter_filter(data).ensemble
+    assert filtered.dtype == np.complex64 and filtered.shape == data.shape
+    residual = np.mean(np.abs(filtered[FAR_FROM_TRACK]) ** 2)
+    tissue_power = np.mean(np.abs(tissue[FAR_FROM_TRACK]) ** 2)
+    # what is left is the noise (1e-6 of the tissue's power), not tissue
+    assert residual / tissue_power < 2e-6
+    assert residual == pytest.approx(NOISE_RMS**2 * (N_T - TISSUE_RANK) / N_T, rel=0.1)
+
+
+def test_filter_keeps_the_moving_point_at_its_true_positions(ensemble):
+    data, _ = ensemble
+    filtered = np.abs(svd_clutter_filter(data).ensemble)
+    for frame, centre in zip(filtered, bubble_track()):
+        peak = np.unravel_index(np.argmax(frame), SHAPE)
+        assert np.all(np.abs(np.array(peak) - centre) <= 0.75), (peak, centre)
+        # the tissue cut takes the point's temporal mean (it sits ~2 of 32 frames on a voxel)
+        assert frame.max() > 0.8 * BUBBLE_PEAK
+
+
+def test_explicit_noise_cut_drops_the_smallest_components(ensemble):
+    data, _ = ensemble
+    result = svd_clutter_filter(data, low=TISSUE_RANK, high=20)
+    assert (result.low, result.high) == (TISSUE_RANK, 20)
+    residual = np.mean(np.abs(result.ensemble[FAR_FROM_TRACK]) ** 2)
+    assert residual == pytest.approx(NOISE_RMS**2 * (20 - TISSUE_RANK) / N_T, rel=0.15)
+
+
+def test_gram_spectrum_matches_a_direct_svd_over_the_full_dynamic_range(ensemble):
+    data, _ = ensemble
+    small = np.ascontiguousarray(data[:, :8, :8, :20])
+    s, v = casorati_spectrum(small)
+    casorati = small.reshape(N_T, -1).T.astype(np.complex128)
+    _, s_ref, vh_ref = np.linalg.svd(casorati, full_matrices=False)
+    # relative to each value: the noise components are 60 dB under the tissue's
+    np.testing.assert_allclose(s, s_ref, rtol=1e-4)
+    # the singular vectors agree up to a phase each
+    np.testing.assert_allclose(np.abs(np.sum(v * vh_ref.T, axis=0)), 1.0, atol=1e-4)
+
+
+def test_tissue_cutoff_is_the_turning_point_and_scale_free():
+    spectrum = np.concatenate([[3e4, 8e3, 2e3], np.geomspace(40.0, 20.0, 40), np.full(30, 10.0)])
+    assert tissue_cutoff(spectrum) == 3
+    assert tissue_cutoff(spectrum * 1e-5) == 3
+    assert tissue_cutoff(np.array([1.0, 0.0, 0.0, 0.0])) == 1  # rank-1 ensemble, no noise
+
+
+@pytest.mark.parametrize("low, high", [(0, 0), (5, 3), (-1, 10), (0, N_T + 1)])
+def test_bad_cutoffs_are_refused(ensemble, low, high):
+    with pytest.raises(ValueError, match="low, high"):
+        svd_clutter_filter(ensemble[0][:, :4, :4, :4], low=low, high=high)
+
+
+def test_a_real_ensemble_is_refused():
+    with pytest.raises(ValueError, match="ensemble"):
+        svd_clutter_filter(np.zeros((8, 2, 2, 2), np.float32))

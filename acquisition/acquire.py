@@ -26,6 +26,7 @@ from recordings import frame, topics
 
 STARTUP_TIMEOUT_S = 60.0
 DRAIN_TIMEOUT_S = 60.0  # after the drivers finish, how long the recorder may take to catch up
+PROCESSING_FINISH_S = 600.0  # for the processing node's queued volumes and last ensemble
 GONE_SETTLE_S = 0.5  # well inside the 2 s in which a lost unit must be reported
 
 
@@ -73,8 +74,6 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
 
         with Progress("rendering physics", cfg.volumes) as bar:
             render(cfg, progress=lambda k, n: bar.update(k))
-    if cfg.processing.enabled:
-        print("processing: the processing node is not part of this build yet; recording raw data only", file=sys.stderr)
 
     watch = SessionWatch()
     with open_session(listen or cfg.network.listen, connect or cfg.network.connect) as z:
@@ -85,22 +84,29 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
         endpoints = _endpoint_args((), [*reachable(listen), *connect])
         common = ["--debug"] if debug else []
         procs: dict[str, subprocess.Popen] = {}
+        complete = False  # every volume acquired: the processing node may take them all in
         try:
             procs["recorder"] = _spawn(common + ["record", "--session", cfg.name, "--out", str(out), "--compression", cfg.recording.compression] + endpoints)
             if not _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs):
                 return _fail(node, procs, "startup", "the recorder did not start")
+            if cfg.processing.enabled:
+                procs["processing"] = _spawn(common + ["process", "--config", str(config_path)] + endpoints)
+                if not _wait_for(lambda: "processing" in watch.alive, STARTUP_TIMEOUT_S, procs):
+                    return _fail(node, procs, "startup", "the processing node did not start")
             from acquisition.driver_node import default_sync_path
 
             sync = default_sync_path(cfg)
             for u in sorted(cfg.units, key=lambda u: u.is_master):  # the slave first
                 procs[f"driver-{u.name}"] = _spawn(common + ["driver", str(config_path), "--unit", u.name, "--volumes", str(volumes), "--sync", str(sync)] + endpoints)
             code = _monitor(node, cfg, volumes, watch, procs)
+            complete = code == 0
             return code
         except KeyboardInterrupt:
             node.event("warning", "interrupted", "acquisition interrupted by the operator")
             _stop_drivers(procs)
             return 1
         finally:
+            _finish_processing(node, procs.get("processing"), watch, volumes if complete else 0)
             _finish_recorder(procs.get("recorder"), watch)
             for p in procs.values():
                 if p.poll() is None:
@@ -196,6 +202,29 @@ def _stop_drivers(procs: dict) -> None:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionWatch, volumes: int) -> None:
+    """Let the processing node take in the last volumes, then stop it: it finishes what it
+    queued and its last ensemble, and leaves once the recorder has its results."""
+    if proc is None or proc.poll() is not None:
+        if proc is not None and proc.returncode != 0:
+            node.event("warning", "processing_lost", f"the processing node exited with code {proc.returncode}; raw data are recorded, reprocess with ulaop process --from")
+        return
+    deadline = time.monotonic() + DRAIN_TIMEOUT_S
+    while time.monotonic() < deadline:
+        c = watch.status.get("processing", {}).get("counters", {})
+        if c.get("assembled", 0) + c.get("incomplete", 0) + c.get("trigger_mismatch", 0) >= volumes:
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=PROCESSING_FINISH_S)
+    except subprocess.TimeoutExpired:
+        node.event("warning", "processing_stuck", f"the processing node did not finish within {PROCESSING_FINISH_S:g} s; stopped")
+        proc.kill()
+    c = watch.status.get("processing", {}).get("counters", {})
+    print(f"processing: {c.get('processed', 0)} of {c.get('assembled', 0)} volumes processed live ({c.get('skipped', 0)} skipped to keep up), {c.get('localizations', 0)} localizations")
 
 
 def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch) -> None:

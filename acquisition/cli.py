@@ -24,6 +24,9 @@ from recordings.frame import FrameError
 BAD_INPUT, RUNTIME_FAILURE = 2, 1
 
 
+CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
+
+
 class UsageError(ValueError):
     """Bad command-line input that argparse cannot see (e.g. an existing output)."""
 
@@ -163,18 +166,49 @@ def cmd_export(args) -> int:
 
 
 def cmd_process(args) -> int:
-    if not args.from_file:
-        raise UsageError("process: the live processing node is not in this build yet; reprocess a recording with --from IN.mcap --out OUT.mcap")
-    from acquisition.offline import process_recording
+    if args.from_file:
+        from acquisition.offline import process_recording
 
-    if not args.out:
-        raise UsageError("process --from: --out OUT.mcap is required")
-    _readable(args.from_file)
-    out = Path(args.out)
-    if out.exists():
-        raise UsageError(f"{out}: exists; choose another --out")
-    n = process_recording(Path(args.from_file), out, args.iq)
-    print(f"{out}: {n} volumes beamformed from {args.from_file}")
+        if not args.out:
+            raise UsageError("process --from: --out OUT.mcap is required")
+        _readable(args.from_file)
+        out = Path(args.out)
+        if out.exists():
+            raise UsageError(f"{out}: exists; choose another --out")
+        counts = process_recording(Path(args.from_file), out, args.iq)
+        problems = ", ".join(f"{k} {v}" for k, v in counts.items() if k not in ("volumes", "localizations"))
+        print(f"{out}: {counts['volumes']} volumes processed, {counts['localizations']} localizations from {args.from_file}{'; ' + problems if problems else ''}")
+        return 0
+    from acquisition.network import open_session
+    from acquisition.processing_node import ProcessingNode, wait_for_config
+
+    if not (args.session or args.config):
+        raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
+    cfg = load_config(args.config) if args.config else None
+    stop = _until_signalled()
+    with open_session(args.listen, args.connect) as z:
+        if cfg is None:
+            cfg = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
+            if cfg is None:
+                raise UsageError(f"process --session {args.session}: no config from the session within {CONFIG_WAIT_S:g} s (is its master driver or a replay running?)")
+        node = ProcessingNode(z, cfg, args.iq)
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            node.stop()
+    print(f"processing {cfg.name}: {node.counts['processed']} of {node.counts['assembled']} volumes processed, {node.counts['skipped']} skipped, {node.counts['localizations']} localizations")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from acquisition.report import write_report
+
+    _readable(args.file)
+    rows = write_report(Path(args.file), Path(args.out))
+    for name, r in rows.items():
+        print(f"{name}: mean {r['mean_um']:.1f} um, p75 {r['p75_um']:.1f} um, max {r['max_um']:.1f} um, recall {r['recall']:.2f}, precision {r['precision']:.2f} ({r['paired']} paired)")
+    print(f"report: {Path(args.out) / 'index.md'}")
     return 0
 
 
@@ -235,12 +269,19 @@ def build_parser() -> argparse.ArgumentParser:
     _endpoints(s)
     s.set_defaults(run=cmd_replay)
 
-    s = sub.add_parser("process", help="processing: --from IN.mcap --out OUT.mcap beamforms every volume of a recording")
+    s = sub.add_parser("process", help="processing node on a live session (--session S | --config CONFIG), or --from IN.mcap --out OUT.mcap offline")
     s.add_argument("--from", dest="from_file", metavar="IN.mcap")
     s.add_argument("--out")
-    s.add_argument("--iq", action="store_true", help="also write the IQ volumes")
-    s.add_argument("--session", help=argparse.SUPPRESS)
+    s.add_argument("--iq", action="store_true", help="also publish/write the IQ volumes")
+    s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
+    s.add_argument("--config", help="live: the session's config file")
+    _endpoints(s)
     s.set_defaults(run=cmd_process)
+
+    s = sub.add_parser("report", help="figures and the localization-error table of a processed recording")
+    s.add_argument("file")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=cmd_report)
 
     s = sub.add_parser("info", help="topics, counts, duration, config, losses of a recording")
     s.add_argument("file")

@@ -29,6 +29,7 @@ N_ELEMENTS = 512
 N_CHANNELS = 256
 SESSION_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # it becomes a zenoh key segment
 COMPRESSIONS = ("lz4", "zstd", "none")
+MOTION_MODES = ("affine", "two-stage", "none")  # the motion frame's stage (SPEC section 4)
 TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "faults")
 
 
@@ -49,7 +50,23 @@ class ReceiveSettings:
 
 @dataclass(frozen=True)
 class ProcessingSettings:
+    """The processing node: the beamformed box, motion estimation, clutter filter,
+    localization and super-resolution (issue 5)."""
+
     enabled: bool = True
+    backend: str = "auto"  # beamforming: "auto" | "cpu" | "cuda"
+    roi_x_m: tuple[float, float] | None = None  # None: the imaged box of [receive]
+    roi_y_m: tuple[float, float] | None = None
+    roi_z_m: tuple[float, float] | None = None
+    voxel_m: tuple[float, float, float] = (1.5e-4, 1.5e-4, 1.0e-4)
+    f_number: float = 1.0
+    motion: str = "affine"  # stage 1 only (rigid, 6 DOF), "two-stage" (+ B-spline FFD) or "none"
+    ffd_every: int = 10  # stage 2 on every n-th processed volume (the others reuse the last)
+    clutter: str = "svd"  # "svd" (cut-offs below) or "median" (still-tissue background, for slow flow)
+    svd_ensemble: int = 64  # volumes per clutter-filter block
+    svd_cutoff: tuple[int, int] | None = None  # (first kept, first dropped) singular vector; None: automatic
+    sr_voxel_m: float = 2.0e-5
+    echo_delay_s: float = 0.0  # the contrast agent's echo onset behind a linear scatterer's (calibration)
 
 
 @dataclass(frozen=True)
@@ -246,6 +263,15 @@ def _list_of(item, length: int | None = None):
     return parse
 
 
+def _svd_cutoff(v):
+    if v == "auto":
+        return None
+    lo, hi = _list_of(_integer, 2)(v)
+    if not 0 <= lo < hi:
+        raise ValueError(f'expected "auto" or [first kept, first dropped] with 0 <= first < second, got {list(v)!r}')
+    return (lo, hi)
+
+
 def _unit_volume(v):
     v = _list_of(lambda x: x)(v)
     if len(v) != 2 or _string(v[0]) not in UNIT_NAMES:
@@ -384,7 +410,25 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     t.finish()
 
     t = root.table("processing")
-    processing = ProcessingSettings(enabled=t.get("enabled", _boolean, True))
+    d = ProcessingSettings()
+    bounds = _list_of(_number, 2)
+    increasing = lambda b: b[0] < b[1]  # noqa: E731
+    processing = ProcessingSettings(
+        enabled=t.get("enabled", _boolean, d.enabled),
+        backend=t.get("backend", _choice("auto", "cpu", "cuda"), d.backend),
+        roi_x_m=t.get("roi_x_m", bounds, None, increasing),
+        roi_y_m=t.get("roi_y_m", bounds, None, increasing),
+        roi_z_m=t.get("roi_z_m", bounds, None, lambda b: 0 < b[0] < b[1]),
+        voxel_m=t.get("voxel_m", _list_of(_number, 3), d.voxel_m, lambda v: all(1e-6 <= x <= 1e-2 for x in v)),
+        f_number=t.get("f_number", _number, d.f_number, lambda v: 0 < v <= 10),
+        motion=t.get("motion", _choice(*MOTION_MODES), d.motion),
+        ffd_every=t.get("ffd_every", _integer, d.ffd_every, lambda v: v >= 1),
+        clutter=t.get("clutter", _choice("svd", "median"), d.clutter),
+        svd_ensemble=t.get("svd_ensemble", _integer, d.svd_ensemble, lambda v: 8 <= v <= 1024),
+        svd_cutoff=t.get("svd_cutoff", _svd_cutoff, None),
+        sr_voxel_m=t.get("sr_voxel_m", _number, d.sr_voxel_m, lambda v: 1e-6 <= v <= 1e-3),
+        echo_delay_s=t.get("echo_delay_s", _number, d.echo_delay_s, lambda v: -1e-6 <= v <= 1e-6),
+    )
     t.finish()
 
     t = root.table("network")
@@ -482,6 +526,15 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
                 "sequence.angles_deg",
                 f"transmit {i} ({math.degrees(ax):g}, {math.degrees(ay):g}) deg steers beyond {math.degrees(angle_limit):.1f} deg, the grating-lobe limit of a {probe_s.pitch_m * 1e3:g} mm pitch at {seq.center_frequency_hz / 1e6:g} MHz",
             )
+
+    proc, rx = cfg.processing, cfg.receive
+    box = {"x": (-rx.half_width_m, rx.half_width_m), "y": (-rx.half_width_m, rx.half_width_m), "z": rx.depth_m}
+    for axis, roi in zip("xyz", (proc.roi_x_m, proc.roi_y_m, proc.roi_z_m)):
+        lo, hi = box[axis]
+        if roi is not None and not (lo - 1e-9 <= roi[0] and roi[1] <= hi + 1e-9):
+            fail(f"processing.roi_{axis}_m", f"[{roi[0]:g}, {roi[1]:g}] m leaves the imaged box [{lo:g}, {hi:g}] m of [receive]")
+    if proc.svd_cutoff is not None and proc.svd_cutoff[1] > proc.svd_ensemble:
+        fail("processing.svd_cutoff", f"{list(proc.svd_cutoff)} reaches past processing.svd_ensemble = {proc.svd_ensemble}")
 
     fs = seq.fs_hz
     ratio = MASTER_CLOCK_HZ / fs

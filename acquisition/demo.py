@@ -1,8 +1,10 @@
-"""``ulaop demo``: the paper's simulated two-unit session, recorded and reported.
+"""``ulaop demo``: the paper's simulated two-unit session, processed, recorded, reported.
 
-What exists so far: the config, the physics (rendered once and cached), a live session
-(``acquire``: two driver processes publishing over zenoh, the recorder writing MCAP), a
-synchronization check of every recorded volume, a beamformed volume, and a report.
+The physics (rendered once and cached), a live session (``acquire``: two driver
+processes publishing over zenoh, the live processing node, the recorder writing MCAP), a
+synchronization check of every recorded volume, every volume reprocessed from the
+recording (this machine's two cores cannot beamform 333 volumes/s live, so the live node
+skips and the reprocessing fills in, through the same pipeline), and ``ulaop report``.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.acquire import run_acquire
+from acquisition.offline import process_recording
+from acquisition.report import write_report
 from acquisition.config import SessionConfig, derived_figures
 from acquisition.progress import Progress
 from acquisition.simulation import render
@@ -40,18 +44,23 @@ def run_demo(cfg: SessionConfig, config_path: Path, out: Path) -> int:
     if code != 0:
         return code
     info = inspect(recording)
-    pairs, mismatched, first = _check_pairs(cfg, recording)
+    pairs, mismatched = _check_pairs(cfg, recording)
     rf = [info.topics[topics.rf(cfg.name, u.name)] for u in cfg.units]
     span_s = (max(t.last_log_ns for t in rf) - min(t.first_log_ns for t in rf)) / 1e9
     rate = min(t.messages for t in rf) / max(span_s, 1e-9)
     print(f"recorded {pairs}/{cfg.volumes} synchronized volumes at {rate:.0f} volumes/s ({sum(t.bytes for t in rf) / max(span_s, 1e-9) / 1e9:.2f} GB/s) into {recording}")
 
+    processed = out / "processed.mcap"
+    processed.unlink(missing_ok=True)
+    t = time.perf_counter()
+    counts = process_recording(recording, processed)
+    process_s = time.perf_counter() - t
+    print(f"processed {counts['volumes']} volumes ({counts['localizations']} localizations) in {process_s:.0f} s into {processed}")
+
     report = out / "report"
     report.mkdir(exist_ok=True)
     _plots(cfg, rendered, report)
-    t = time.perf_counter()
-    _bmode_mips(cfg, first, report)
-    print(f"beamformed volume 0 of the recording in {time.perf_counter() - t:.1f} s")
+    rows = write_report(processed, report)
     lines = [
         f"# ulaop demo: session `{cfg.name}`",
         "",
@@ -59,35 +68,34 @@ def run_demo(cfg: SessionConfig, config_path: Path, out: Path) -> int:
         f"- data rate {fig['rate_total_bytes_s'] / 1e9:.2f} GB/s (two units); session {fig['session_bytes'] / 1e9:.2f} GB",
         f"- physics rendered in {render_s:.1f} s ({'cached' if render_s < 5 else 'fresh'})",
         f"- recording `{recording}`: {pairs} volumes paired by volume index and equal trigger_ns, {mismatched} mismatched, {sum(t.lost for t in info.topics.values())} frames lost; {rate:.0f} volumes/s recorded ({acquire_s:.0f} s for the session; this machine's recorder, not the units, sets the pace)",
+        f"- reprocessed `{processed}`: {counts['volumes']} volumes in {process_s:.0f} s ({counts['volumes'] / max(process_s, 1e-9):.1f} volumes/s), motion correction `{cfg.processing.motion}`, clutter filter `{cfg.processing.clutter}`",
         "",
-        "![true probe motion](motion.png)",
+        "![true probe motion](motion_truth.png)",
         "![scene](scene.png)",
         "![channel data](channels.png)",
-        "![B-mode of volume 0, maximum-intensity projections](bmode.png)",
         "",
-        "Replay it with `ulaop replay`, inspect it with `ulaop info`, export it with `ulaop export`.",
-        "Not yet in the pipeline: the live processing node, motion estimation, clutter",
-        "filtering, localization (see the project's open issues).",
+        "Replay it with `ulaop replay`, inspect it with `ulaop info`, export it with `ulaop export`, report any processed recording with `ulaop report`.",
+        "",
     ]
-    (report / "index.md").write_text("\n".join(lines) + "\n")
-    print(f"report: {report / 'index.md'}")
+    index = report / "index.md"
+    index.write_text("\n".join(lines) + index.read_text())
+    for name, r in rows.items():
+        print(f"{name}: mean {r['mean_um']:.1f} um, p75 {r['p75_um']:.1f} um, max {r['max_um']:.1f} um, recall {r['recall']:.2f}, precision {r['precision']:.2f}")
+    print(f"report: {index}")
     return 0 if pairs == cfg.volumes else 1
 
 
-def _check_pairs(cfg: SessionConfig, recording: Path) -> tuple[int, int, dict[str, np.ndarray]]:
-    """Volumes whose two halves agree on volume and trigger_ns; volume 0's channel data."""
+def _check_pairs(cfg: SessionConfig, recording: Path) -> tuple[int, int]:
+    """Volumes whose two halves agree on volume and trigger_ns, and the others."""
     triggers: dict[str, dict[int, list]] = {u.name: {} for u in cfg.units}
-    first: dict[str, np.ndarray] = {}
     wanted = {topics.rf(cfg.name, u.name): u.name for u in cfg.units}
     for m in iter_frames(recording, topics=set(wanted)):
         unit = wanted[m.topic]
         h = frame.peek_header(m.data)
         triggers[unit][h["volume"]] = h["trigger_ns"]
-        if h["volume"] == 0:
-            first[unit] = np.array(frame.decode(m.data).payload)
     a, b = (triggers[u.name] for u in cfg.units)
     pairs = sum(1 for v in a if v in b and a[v] == b[v])
-    return pairs, len(set(a) | set(b)) - pairs, first
+    return pairs, len(set(a) | set(b)) - pairs
 
 
 def _plots(cfg: SessionConfig, rendered, report: Path) -> None:
@@ -107,7 +115,7 @@ def _plots(cfg: SessionConfig, rendered, report: Path) -> None:
     ax.set(xlabel="time [s]", ylabel="displacement of field centre [um]", title="True probe motion")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(report / "motion.png", dpi=110)
+    fig.savefig(report / "motion_truth.png", dpi=110)
     plt.close(fig)
 
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5))
@@ -134,26 +142,4 @@ def _plots(cfg: SessionConfig, rendered, report: Path) -> None:
     ax.set(xlabel=f"channel of unit {cfg.units[0].name}", ylabel="c t / 2 [mm]", title="volume 0, centre transmit: channel envelope")
     fig.tight_layout()
     fig.savefig(report / "channels.png", dpi=110)
-    plt.close(fig)
-
-
-def _bmode_mips(cfg: SessionConfig, first: dict[str, np.ndarray], report: Path) -> None:
-    """Beamform volume 0 from both units' recorded channel data and save its MIPs."""
-    import matplotlib.pyplot as plt
-
-    from acquisition.offline import beamform_halves, imaging_grid
-    from processing.beamform import bmode_db
-
-    grid = imaging_grid(cfg)
-    db = bmode_db(beamform_halves(cfg, first, grid))
-    db -= db.max()
-    xs, ys, zs = (a * 1e3 for a in grid.axes())
-    fig, axes = plt.subplots(1, 3, figsize=(11, 4))
-    views = ((db.max(axis=1).T, (xs[0], xs[-1], zs[-1], zs[0]), "x [mm]", "z [mm]"), (db.max(axis=0).T, (ys[0], ys[-1], zs[-1], zs[0]), "y [mm]", "z [mm]"), (db.max(axis=2).T, (xs[0], xs[-1], ys[-1], ys[0]), "x [mm]", "y [mm]"))
-    for ax, (img, extent, xl, yl) in zip(axes, views):
-        ax.imshow(img, cmap="gray", vmin=-50, vmax=0, extent=extent, aspect="auto")
-        ax.set(xlabel=xl, ylabel=yl)
-    fig.suptitle("volume 0: 9-angle compounded B-mode, maximum-intensity projections (50 dB)")
-    fig.tight_layout()
-    fig.savefig(report / "bmode.png", dpi=110)
     plt.close(fig)

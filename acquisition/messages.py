@@ -58,3 +58,16 @@ def rf_frame(common: dict, block: Block) -> bytes:
 def truth_frame(common: dict, volume: int, pose: np.ndarray, rows: np.ndarray) -> bytes:
     header = {**common, "volume": volume, "matrix": np.asarray(pose, np.float64).tolist()}
     return frame.encode(header, np.ascontiguousarray(rows, np.float32).reshape(-1, 5))
+
+
+def volume_frame(common: dict, volume: int, mode: str, grid, n_tx: int, data: np.ndarray) -> bytes:
+    header = {**common, "volume": volume, "mode": mode, "origin_m": list(grid.origin_m), "spacing_m": list(grid.spacing_m), "n_tx": n_tx}
+    return frame.encode(header, data)
+
+
+def motion_frame(common: dict, volume: int, matrix: np.ndarray, stage: str, quality: float) -> bytes:
+    return frame.encode({**common, "volume": volume, "matrix": np.asarray(matrix, np.float64).tolist(), "stage": stage, "quality": float(quality)})
+
+
+def loc_frame(common: dict, volume: int, rows: np.ndarray) -> bytes:
+    return frame.encode({**common, "volume": volume}, np.ascontiguousarray(rows, np.float32).reshape(-1, 7))

@@ -25,6 +25,15 @@ def _matching(pub: zenoh.Publisher) -> bool:
     return bool(getattr(status, "matching", status))  # a MatchingStatus, or a bool in some releases
 
 
+def query_config(z: zenoh.Session, session_name: str, timeout_s: float) -> bytes | None:
+    """The session's config frame from its queryable (the master's driver, or a replay),
+    or None if nobody answers within ``timeout_s``."""
+    for reply in z.get(topics.config(session_name), timeout=timeout_s):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+    return None
+
+
 class Node:
     def __init__(self, session: zenoh.Session, session_name: str, node_name: str):
         self.z = session

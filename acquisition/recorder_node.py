@@ -20,7 +20,7 @@ from pathlib import Path
 
 import zenoh
 
-from acquisition.node import Node
+from acquisition.node import Node, query_config
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
 from recordings.viz import write_views
@@ -172,11 +172,9 @@ class Recorder:
 
     def _fetch_config(self, z: zenoh.Session) -> None:
         """A late joiner asks the master's driver for the config it missed."""
-        for reply in z.get(topics.config(self.session_name), timeout=1.0):
-            if reply.ok is not None:
-                data = reply.ok.payload.to_bytes()
-                self._queue.put((topics.config(self.session_name), time.time_ns(), data), len(data))
-                return
+        data = query_config(z, self.session_name, 1.0)
+        if data is not None:
+            self._queue.put((topics.config(self.session_name), time.time_ns(), data), len(data))
 
     def counts(self) -> dict[str, int]:
         return dict(self.stats.frames)

@@ -65,7 +65,10 @@ def s_vessel() -> Vessel:
     """The S: a straight run along x with an S jog of two 100 um-radius half turns.
 
     The jog spans 400 um across, under one wavelength (416 um at 3.7 MHz), so it is only
-    resolved by super-localisation; 3 mm/s as in the paper.
+    resolved by super-localisation; 3 mm/s as in the paper. Bubbles are sparse (one per
+    4 mm of vessel): at 3 mm/s a bubble dwells ~0.3 s in a lateral resolution cell, so a
+    denser train looks like still tissue to any clutter filter over a 1 s session
+    (at 1.5 mm spacing every voxel on the path held a bubble two thirds of the time).
     """
     mm = 1e-3
     r, y0, z0 = 0.1, 1.0, 13.0
@@ -73,7 +76,7 @@ def s_vessel() -> Vessel:
     left_turn = np.stack([r * np.sin(theta), y0 + r - r * np.cos(theta), np.full_like(theta, z0)], axis=1)
     right_turn = np.stack([-r * np.sin(theta), y0 + 3 * r - r * np.cos(theta), np.full_like(theta, z0)], axis=1)
     path = np.concatenate([[(-2.5, y0, z0)], left_turn, right_turn[1:], [(2.5, y0 + 4 * r, z0)]]) * mm
-    return Vessel(VESSEL_S, (Route(path),), lumen_radius_m=0.03 * mm, speed_m_s=3e-3, bubble_spacing_m=1.5 * mm)
+    return Vessel(VESSEL_S, (Route(path),), lumen_radius_m=0.03 * mm, speed_m_s=3e-3, bubble_spacing_m=4.0 * mm)
 
 
 def bubbles_at(vessels: tuple[Vessel, ...], time_s: float, duration_s: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.simulator import SessionPhysics
 
-PHYSICS_VERSION = "1"  # bump when a change to the physics changes rendered data
+PHYSICS_VERSION = "2"  # bump when a change to the physics changes rendered data
 
 
 def cache_root(configured: str | None = None) -> Path:

@@ -200,3 +200,31 @@ def transmit_field_factor(
     qy = pts[:, 1:2] - z * (n[None, :, 1] / n[None, :, 2])
     edge = 0.5 * np.sqrt(wavelength * np.maximum(z, 1e-6))
     return 0.5 * erfc((np.hypot(qx, qy) - aperture_radius_m) / (np.sqrt(2.0) * edge))
+
+
+def receive_apodization(points_m: np.ndarray, element_pos_m: np.ndarray, f_number: float) -> np.ndarray:
+    """The beamformer's receive weights [n, n_el]: a disc of diameter z / F around each
+    point, tapered by (1 - rho^2)^2 and times the obliquity cos(theta) (the numba and CUDA
+    kernels of ``processing.beamform`` inline the same formula)."""
+    p = np.asarray(points_m, dtype=np.float64)[:, None, :]
+    d = p - np.asarray(element_pos_m, dtype=np.float64)[None, :, :]
+    half = p[..., 2] / (2.0 * f_number)
+    rho2 = (d[..., 0] ** 2 + d[..., 1] ** 2) / half**2
+    return np.where(rho2 < 1.0, (1.0 - rho2) ** 2, 0.0) * d[..., 2] / np.linalg.norm(d, axis=-1)
+
+
+def axial_scale(points_m: np.ndarray, directions: np.ndarray, element_pos_m: np.ndarray, f_number: float) -> np.ndarray:
+    """d(echo time)/dz in units of 2/c at each point [n], for the compounded image.
+
+    tau = n_i.r / c + |r - p_e| / c grows with depth by (n_iz + cos theta_e) / c, less
+    than 2 / c for steered transmits and oblique receive paths: the beamformed axial PSF
+    is the pulse stretched by 1 / scale (about 3.5 % at the paper's setup), and a depth
+    read off the pulse's own timing must be divided by it. Averaged over the transmits and
+    the receive apodization.
+    """
+    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    w = receive_apodization(p, element_pos_m, f_number)
+    d = p[:, None, :] - np.asarray(element_pos_m, dtype=np.float64)[None, :, :]
+    cos_rx = d[..., 2] / np.linalg.norm(d, axis=-1)
+    rx = np.sum(w * cos_rx, axis=1) / np.maximum(np.sum(w, axis=1), 1e-30)
+    return 0.5 * (float(np.mean(np.asarray(directions)[:, 2])) + rx)

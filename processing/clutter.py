@@ -102,3 +102,22 @@ def svd_clutter_filter(ensemble: np.ndarray, low: int | None = None, high: int |
     projector_t = (kept.conj() @ kept.T).astype(np.complex64)
     filtered = projector_t @ ensemble.reshape(n_t, -1).astype(np.complex64, copy=False)
     return ClutterFiltered(filtered.reshape(ensemble.shape), s, low, high)
+
+
+def median_clutter_filter(ensemble: np.ndarray) -> np.ndarray:
+    """Subtract each voxel's temporal median (real and imaginary parts): the still-tissue
+    estimate that slow microbubbles do not bias.
+
+    For tissue that is still across the ensemble (a fixed probe, or volumes resampled on
+    the reference frame by their motion estimates) the tissue is one constant per voxel.
+    The SVD's first component estimates it by the temporal mean, which includes the
+    bubbles passing the voxel: a bubble that dwells a fraction q of the ensemble in a
+    resolution cell keeps (1 - q) of its amplitude and leaves a ghost of -q along its whole
+    track (q ~ 0.3 for the paper's 3 mm/s vessel over 1 s). The median ignores a bubble
+    as long as q < 1/2. Returns complex64 of the ensemble's shape.
+    """
+    x = np.asarray(ensemble)
+    if x.ndim != 4 or not np.iscomplexobj(x):
+        raise ValueError(f"ensemble: expected complex [n_t, nx, ny, nz], got {x.dtype} {x.shape}")
+    background = np.median(x.real, axis=0) + 1j * np.median(x.imag, axis=0)
+    return (x - background[None]).astype(np.complex64)

@@ -185,6 +185,11 @@ def localize_bubbles(
     sidelobe_level: float = DEFAULT_SIDELOBE_LEVEL,
     onset_fraction: float = DEFAULT_ONSET_FRACTION,
     half_window: int = DEFAULT_HALF_WINDOW,
+    *,
+    echo_delay_s: float = 0.0,
+    directions: np.ndarray | None = None,
+    element_pos_m: np.ndarray | None = None,
+    f_number: float = 1.0,
 ) -> np.ndarray:
     """Isolated microbubbles of one volume, float32 [N, 4]: x, y, z [m], amplitude.
 
@@ -200,6 +205,12 @@ def localize_bubbles(
         notes; a radius of 0 turns its test off.
     onset_fraction : the fraction of the axial peak that marks the onset.
     half_window : voxels each side of the peak in the lateral Gaussian fits.
+    echo_delay_s : how much later the agent's echo sets in than a linear scatterer's
+        (its ring-up), a property of the agent and the pulse measured on a calibration
+        target (``processing.echo_delay_s`` in the config).
+    directions, element_pos_m, f_number : the beamforming geometry; when given, the
+        onset-to-centre depth is divided by :func:`acoustics.axial_scale` at each
+        localization (the compounded PSF is stretched by steering and receive obliquity).
 
     Peaks whose fit window or leading edge is cut by the volume's faces are dropped.
     Rows are in the peaks' voxel order (C order).
@@ -217,7 +228,11 @@ def localize_bubbles(
     fit = fit[ok]
     out = np.empty((len(fit), 4), np.float32)
     out[:, :3] = np.asarray(grid.origin_m) + fit[:, :3] * np.asarray(grid.spacing_m)
-    out[:, 2] += onset_offset_m(center_frequency_hz, pulse_cycles, sound_speed_m_s, onset_fraction)
+    # the echo's onset lies (t_onset + delay) after the scatterer's echo time, i.e.
+    # (offset - delay c / 2) above it on the pulse's c / 2 scale, stretched by 1 / scale
+    offset = onset_offset_m(center_frequency_hz, pulse_cycles, sound_speed_m_s, onset_fraction) - echo_delay_s * sound_speed_m_s / 2.0
+    scale = 1.0 if directions is None or element_pos_m is None else acoustics.axial_scale(out[:, :3], directions, element_pos_m, f_number)
+    out[:, 2] += offset / scale
     out[:, 3] = fit[:, 3]
     return out
 

@@ -11,8 +11,13 @@ Stage 2, offline or at a lower rate: a cubic B-spline free-form deformation ``u`
 of the rigid pose, ``p_ref = M_k @ (p + u(p))`` with ``u`` in volume k's probe frame,
 regularised by its bending energy.
 
-Intensity: the B-mode in dB (SPEC section 4 ``bmode`` volumes), floored at
-``mean + floor_db``. In dB a change of gain is an additive offset, which the estimators
+Intensity: the B-mode in dB (SPEC section 4 ``bmode`` volumes), clipped 1 dB above its
+mean and floored at ``mean + floor_db``. The clipping is for the microbubbles: they move through
+the tissue and, in the simulated paper scene, their echoes stand ~17 dB above the
+speckle with side lobes over millimetres; unclipped they dragged the estimate to 58 um
+RMS on the paper's handheld motion, clipped at mean + 10 / 3 / 1 / 0 dB to 31 / 13 /
+10.3 / 9.8 um (64 volumes, error at the box's corners); on bubble-free speckle 1 dB costs
+nothing measurable. In dB a change of gain is an additive offset, which the estimators
 take out exactly; the floor removes the speckle nulls, whose depth and position are the
 least stable part of speckle under decorrelation and whose steep log gradients would
 otherwise dominate the least squares. On 12 of the tests' speckle volumes (10-30 %
@@ -37,6 +42,7 @@ from processing.beamform import VolumeGrid
 from processing.transforms import apply_pose, invert_pose, pose_matrix
 
 DEFAULT_FLOOR_DB = -2.0  # ~ the median of fully developed speckle minus 3 dB
+CEILING_DB = 1.0  # bright speckle, microbubbles and their side lobes clipped 1 dB above the mean (see module notes)
 MIN_OVERLAP = 0.25  # fewer samples inside the moving volume than this share: no estimate
 
 
@@ -338,7 +344,8 @@ class MotionTracker:
 
 
 def _floored(volume: np.ndarray, grid: VolumeGrid, floor_db: float, name: str) -> np.ndarray:
-    """float32 dB floored at ``mean + floor_db``; a non-finite mean flags any NaN or inf."""
+    """float32 dB clipped at ``mean + CEILING_DB``, then floored at the clipped volume's
+    ``mean + floor_db``; a non-finite mean flags any NaN or inf."""
     v = np.asarray(volume)
     if v.shape != tuple(grid.shape):
         raise ValueError(f"{name}: shape {v.shape} does not match the grid {tuple(grid.shape)}")
@@ -346,7 +353,8 @@ def _floored(volume: np.ndarray, grid: VolumeGrid, floor_db: float, name: str) -
     mean = float(np.mean(v, dtype=np.float64))
     if not np.isfinite(mean):
         raise ValueError(f"{name}: non-finite values")
-    return np.maximum(v, np.float32(mean + floor_db))
+    v = np.minimum(v, np.float32(mean + CEILING_DB))
+    return np.maximum(v, np.float32(float(np.mean(v, dtype=np.float64)) + floor_db))
 
 
 def _sample_lattice(shape, lateral_step: int) -> np.ndarray:
@@ -518,3 +526,57 @@ def _bending_energy(shape, spacing_m) -> np.ndarray:
     terms = [along([second[d] if e == d else eye[e] for e in range(3)]) for d in range(3)]
     terms += [np.sqrt(2.0) * along([first[e] if e in (d0, d1) else eye[e] for e in range(3)]) for d0 in range(3) for d1 in range(d0 + 1, 3)]
     return sum(t.T @ t for t in terms)
+
+
+def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wavenumber_rad_m: float) -> np.ndarray:
+    """A compounded IQ volume resampled on the reference frame's voxels: out(r) = iq(M^-1 r).
+
+    Motion compensation before the clutter filter: in the reference frame tissue stays put,
+    so it keeps to the SVD's first components while the probe moves. The beamformed IQ
+    carries the carrier's phase, about exp(j wavenumber z) with wavenumber = 2 k (pulse
+    and echo), which varies by ~pi per axial voxel; it is taken out before the trilinear
+    interpolation and put back at the sampled depth, so only the slowly varying envelope
+    is interpolated. Voxels whose source lies outside the volume are 0.
+
+    iq : complex64 [nx, ny, nz] on ``grid`` (volume k's probe frame); matrix : M_k [4, 4].
+    """
+    v = np.asarray(iq)
+    if v.shape != tuple(grid.shape) or not np.iscomplexobj(v):
+        raise ValueError(f"iq: expected complex {tuple(grid.shape)}, got {v.dtype} {v.shape}")
+    inv = invert_pose(_checked_pose(matrix, "matrix"))
+    zs = grid.axes()[2]
+    base = (v * np.exp(-1j * wavenumber_rad_m * zs)[None, None, :]).astype(np.complex64)
+    out = np.empty(grid.shape, np.complex64)
+    _warp(base, np.asarray(grid.origin_m, np.float64), np.asarray(grid.spacing_m, np.float64), inv, float(wavenumber_rad_m), out)
+    return out
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def _warp(base, origin, spacing, inv, wavenumber, out):
+    nx, ny, nz = base.shape
+    for ix in nb.prange(nx):
+        x = origin[0] + ix * spacing[0]
+        for iy in range(ny):
+            y = origin[1] + iy * spacing[1]
+            for iz in range(nz):
+                z = origin[2] + iz * spacing[2]
+                px = inv[0, 0] * x + inv[0, 1] * y + inv[0, 2] * z + inv[0, 3]
+                py = inv[1, 0] * x + inv[1, 1] * y + inv[1, 2] * z + inv[1, 3]
+                pz = inv[2, 0] * x + inv[2, 1] * y + inv[2, 2] * z + inv[2, 3]
+                u = (px - origin[0]) / spacing[0]
+                w = (py - origin[1]) / spacing[1]
+                t = (pz - origin[2]) / spacing[2]
+                i, j, k = int(np.floor(u)), int(np.floor(w)), int(np.floor(t))
+                if i < 0 or j < 0 or k < 0 or i >= nx - 1 or j >= ny - 1 or k >= nz - 1:
+                    out[ix, iy, iz] = 0
+                    continue
+                fu, fw, ft = u - i, w - j, t - k
+                acc = 0j
+                for di in range(2):
+                    a = fu if di else 1.0 - fu
+                    for dj in range(2):
+                        b = a * (fw if dj else 1.0 - fw)
+                        for dk in range(2):
+                            acc += b * (ft if dk else 1.0 - ft) * base[i + di, j + dj, k + dk]
+                phase = wavenumber * pz
+                out[ix, iy, iz] = acc * complex(np.cos(phase), np.sin(phase))

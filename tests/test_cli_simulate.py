@@ -51,6 +51,6 @@ def test_demo_runs_a_session_and_writes_its_report(tmp_path, monkeypatch, capsys
     report = (out / "report" / "index.md").read_text()
     assert "6 volumes paired" in report and "0 frames lost" in report
     assert (out / "session.mcap").stat().st_size > 1_000_000
-    for png in ("motion.png", "scene.png", "channels.png"):
+    for png in ("motion_truth.png", "scene.png", "channels.png", "motion.png", "sr_mips.png"):
         assert (out / "report" / png).stat().st_size > 1000
     assert "report:" in capsys.readouterr().out

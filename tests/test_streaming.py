@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from acquisition.config import builtin_config_path, load_config
+from acquisition.pipeline import processing_grid
 from acquisition.simulation import render
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair
@@ -281,15 +282,41 @@ def test_process_from_a_recording_adds_a_beamformed_volume_per_volume(tmp_path, 
 
     cfg = load_config(QUICK)
     before, after = frames_by_topic(src), frames_by_topic(dst)
+    results = {topics.volume("quick", "bmode"), topics.volume("quick", "iq"), topics.motion("quick"), topics.loc("quick")}
     for topic, frames in before.items():
-        assert after[topic] == frames  # the input copied verbatim
+        if topic not in results:  # the live node's results are replaced, everything else copied verbatim
+            assert after[topic] == frames
     bmode = [frame.decode(d) for d in after[topics.volume("quick", "bmode")]]
     iq = [frame.decode(d) for d in after[topics.volume("quick", "iq")]]
     assert [f.header["volume"] for f in bmode] == list(range(cfg.volumes)) == [f.header["volume"] for f in iq]
     f = bmode[0]
-    assert f.payload.dtype == np.float32 and f.payload.shape == (48, 48, 128) and iq[0].payload.dtype == np.complex64
+    assert f.payload.dtype == np.float32 and f.payload.shape == processing_grid(cfg).shape and iq[0].payload.dtype == np.complex64
     origin, spacing = np.array(f.header["origin_m"]), np.array(f.header["spacing_m"])
     brightest = origin + spacing * np.array(np.unravel_index(np.argmax(f.payload), f.payload.shape))
     nearest = min(np.abs(brightest - np.array(p_)).max() for p_ in cfg.sim.points_m)
     assert nearest <= spacing.max()  # a point target, to within a voxel
     assert "/viz/mip/xz" in {m.topic for m in iter_frames(dst)}
+
+
+def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_path, env):
+    out = tmp_path / "s.mcap"
+    p = ulaop("acquire", str(QUICK), "--out", str(out), "--listen", free_endpoint(), env=env)
+    stdout, stderr = p.communicate(timeout=180)
+    assert p.returncode == 0, stderr
+    cfg = load_config(QUICK)
+    frames = frames_by_topic(out)
+    status = [frame.decode(d).header for d in frames[topics.status("quick", "processing")]]
+    final = status[-1]["counters"]
+    # every volume was assembled, and either processed or skipped (never waited for)
+    assert final["assembled"] == cfg.volumes == final["processed"] + final.get("skipped", 0)
+    bmode = [frame.decode(d) for d in frames[topics.volume("quick", "bmode")]]
+    motion = [frame.decode(d).header for d in frames[topics.motion("quick")]]
+    assert len(bmode) == final["processed"] == len(motion) > 0
+    assert [f.header["volume"] for f in bmode] == [m["volume"] for m in motion]
+    assert bmode[0].payload.shape == processing_grid(cfg).shape
+    corners = np.array([[x, y, z, 1.0] for x in (-4e-3, 4e-3) for y in (-4e-3, 4e-3) for z in (0.012, 0.022)])
+    for m in motion:  # the quick scene does not move: every estimate is the identity, to a few um
+        assert m["stage"] == "affine"
+        assert np.abs((np.asarray(m["matrix"]) - np.eye(4)) @ corners.T).max() < 15e-6
+    assert inspect(out).lost == 0
+    assert "live" in stdout and "skipped" in stdout

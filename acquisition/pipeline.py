@@ -1,0 +1,137 @@
+"""The processing chain of a session, volume by volume: the one the live node and the
+offline reprocessing share.
+
+Per volume: both units' blocks into one compounded IQ volume on the processing box,
+its B-mode, the probe's motion (stage 1 rigid, optionally stage 2 B-spline on top).
+With motion correction the IQ volume is then resampled on the reference frame
+(:func:`processing.motion.warp_to_reference`), so that tissue stays still across the
+ensemble and the clutter filter's first components hold it however the probe moves.
+Per ensemble of ``processing.svd_ensemble`` volumes: the SVD clutter filter, then
+microbubble localization in each filtered volume; each localization is given in its
+volume's probe frame and in the reference frame (through stage 2 where it ran).
+Without motion correction both are the probe frame's, and the filter sees the moving
+tissue as it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from acquisition.config import SessionConfig
+from processing import clutter, localization, motion
+from processing.beamform import VolumeGrid, beamform_rf, bmode_db
+from processing.transforms import apply_pose, invert_pose
+
+MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too few volumes for the SVD)
+
+
+def processing_grid(cfg: SessionConfig) -> VolumeGrid:
+    """The box of ``[processing]`` (default: the imaged box of ``[receive]``) at ``voxel_m``."""
+    p, rx = cfg.processing, cfg.receive
+    bounds = (p.roi_x_m or (-rx.half_width_m, rx.half_width_m), p.roi_y_m or (-rx.half_width_m, rx.half_width_m), p.roi_z_m or rx.depth_m)
+    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, p.voxel_m))
+    return VolumeGrid.spanning(*bounds, shape)
+
+
+def assemble_block(cfg: SessionConfig, halves: dict[str, np.ndarray]) -> np.ndarray:
+    """Both units' blocks (int16 [n_tx, 256, n_samples]) as one [n_tx, 512, n_samples] in
+    the array's element order."""
+    seq = cfg.sequence
+    rf = np.empty((seq.n_tx, len(cfg.probe.elements), seq.n_samples), np.int16)
+    for u in cfg.units:
+        rf[:, cfg.probe.array_indices(u.elements)] = halves[u.name]
+    return rf
+
+
+@dataclass(frozen=True)
+class VolumeResult:
+    volume: int
+    iq: np.ndarray  # complex64 [nx, ny, nz]
+    bmode: np.ndarray  # float32 dB [nx, ny, nz]
+    matrix: np.ndarray  # M_k [4, 4] (SPEC section 1), identity without motion correction
+    quality: float
+    stage: str  # the motion frame's stage, or "none" (no motion frame)
+    ffd: motion.FfdResult | None  # stage 2, "two-stage" only
+
+
+@dataclass(frozen=True)
+class _Member:
+    """What the ensemble keeps of a volume until it is filtered."""
+
+    volume: int
+    iq: np.ndarray  # as the clutter filter takes it: on the reference frame when corrected
+    matrix: np.ndarray
+    stage: str
+    ffd: motion.FfdResult | None
+
+
+class Pipeline:
+    """Feed volumes with :meth:`volume`; localizations come out per ensemble."""
+
+    def __init__(self, cfg: SessionConfig, backend: str | None = None):
+        self.cfg = cfg
+        self.grid = processing_grid(cfg)
+        self.backend = backend or cfg.processing.backend
+        self.tracker: motion.MotionTracker | None = None
+        self._ensemble: list[_Member] = []
+        self._ffd: motion.FfdResult | None = None
+        self._processed = 0
+        seq = cfg.sequence
+        self.wavenumber_rad_m = 4.0 * np.pi * seq.center_frequency_hz / seq.sound_speed_m_s  # pulse and echo
+
+    def beamform(self, halves: dict[str, np.ndarray]) -> np.ndarray:
+        seq, p = self.cfg.sequence, self.cfg.processing
+        rf = assemble_block(self.cfg, halves)
+        return beamform_rf(rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, self.cfg.probe.element_positions(), seq.directions(), self.grid, p.f_number, self.backend)
+
+    def volume(self, index: int, halves: dict[str, np.ndarray]) -> VolumeResult:
+        """Beamform one volume and estimate its motion; it joins the current ensemble."""
+        iq = self.beamform(halves)
+        bmode = bmode_db(iq)
+        p = self.cfg.processing
+        if p.motion == "none":
+            result, filter_input = VolumeResult(index, iq, bmode, np.eye(4), 1.0, "none", None), iq
+        else:
+            if self.tracker is None:
+                self.tracker = motion.MotionTracker(bmode, self.grid)
+            refine = p.motion == "two-stage" and self._processed % p.ffd_every == 0
+            est = self.tracker.update(bmode, refine=refine)
+            if est.ffd is not None:
+                self._ffd = est.ffd  # the volumes in between reuse the last deformation
+            filter_input = motion.warp_to_reference(iq, self.grid, est.matrix, self.wavenumber_rad_m)
+            result = VolumeResult(index, iq, bmode, est.matrix, float(est.quality), p.motion, self._ffd if p.motion == "two-stage" else None)
+        self._processed += 1
+        self._ensemble.append(_Member(index, filter_input, result.matrix, result.stage, result.ffd))
+        return result
+
+    def ready(self) -> bool:
+        return len(self._ensemble) >= self.cfg.processing.svd_ensemble
+
+    def localize(self) -> tuple[list[tuple[int, np.ndarray]], dict]:
+        """Filter the ensemble gathered so far and localize in each of its volumes.
+
+        Returns ([(volume, float32 [N, 7] loc rows of SPEC section 4)], filter info);
+        an ensemble shorter than MIN_ENSEMBLE is dropped unfiltered."""
+        block, self._ensemble = self._ensemble, []
+        if len(block) < MIN_ENSEMBLE:
+            return [], {"dropped_volumes": len(block)}
+        seq, p = self.cfg.sequence, self.cfg.processing
+        stack = np.stack([m.iq for m in block])
+        if p.clutter == "median":
+            filtered_volumes, info = clutter.median_clutter_filter(stack), {"clutter": "median"}
+        else:
+            f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
+            filtered_volumes, info = f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}
+        geometry = {"echo_delay_s": p.echo_delay_s, "directions": seq.directions(), "element_pos_m": self.cfg.probe.element_positions(), "f_number": p.f_number}
+        out = []
+        for r, vol in zip(block, filtered_volumes):
+            found = localization.localize_bubbles(vol, self.grid, seq.center_frequency_hz, seq.pulse_cycles, seq.sound_speed_m_s, **geometry)
+            if r.stage == "none":
+                probe_frame = ref = found[:, :3]
+            else:  # found in the reference frame (rigid): back to the probe frame, then through both stages
+                probe_frame = apply_pose(invert_pose(r.matrix), found[:, :3])
+                ref = motion.map_to_reference(probe_frame, r.matrix, r.ffd)
+            out.append((r.volume, np.concatenate([probe_frame, ref, found[:, 3:4]], axis=1).astype(np.float32)))
+        return out, info

@@ -62,7 +62,7 @@ class ProcessingSettings:
     f_number: float = 1.0
     motion: str = "affine"  # stage 1 only (rigid, 6 DOF), "two-stage" (+ B-spline FFD) or "none"
     ffd_every: int = 10  # stage 2 on every n-th processed volume (the others reuse the last)
-    clutter: str = "svd"  # "svd" (cut-offs below) or "median" (still-tissue background, for slow flow)
+    clutter: str = "svd"  # "svd" (cut-offs below) or "robust" (still-tissue background, for slow flow)
     svd_ensemble: int = 64  # volumes per clutter-filter block
     svd_cutoff: tuple[int, int] | None = None  # (first kept, first dropped) singular vector; None: automatic
     sr_voxel_m: float = 2.0e-5
@@ -423,7 +423,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         f_number=t.get("f_number", _number, d.f_number, lambda v: 0 < v <= 10),
         motion=t.get("motion", _choice(*MOTION_MODES), d.motion),
         ffd_every=t.get("ffd_every", _integer, d.ffd_every, lambda v: v >= 1),
-        clutter=t.get("clutter", _choice("svd", "median"), d.clutter),
+        clutter=t.get("clutter", _choice("svd", "robust"), d.clutter),
         svd_ensemble=t.get("svd_ensemble", _integer, d.svd_ensemble, lambda v: 8 <= v <= 1024),
         svd_cutoff=t.get("svd_cutoff", _svd_cutoff, None),
         sr_voxel_m=t.get("sr_voxel_m", _number, d.sr_voxel_m, lambda v: 1e-6 <= v <= 1e-3),

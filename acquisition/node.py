@@ -45,6 +45,7 @@ class Node:
         self.state = "starting"
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()
+        self._event_lock = threading.Lock()
         self._last_status = 0.0
         self._token = session.liveliness().declare_token(topics.alive(session_name, node_name))
 
@@ -77,11 +78,13 @@ class Node:
         return common_header(kind, self.session_name, seq)
 
     def event(self, level: str, code: str, message: str) -> bytes:
-        """Publish an event; returns its frame (a recorder also writes its own)."""
+        """Publish an event; returns its frame (a recorder also writes its own). Safe from
+        several threads: a seq is taken and sent under one lock, so they go out in order."""
         key = topics.event(self.session_name)
-        h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message}
-        data = frame.encode(h)
-        self.put(key, data)
+        with self._event_lock:
+            h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message}
+            data = frame.encode(h)
+            self.put(key, data)
         return data
 
     def publish_status(self, force: bool = False) -> None:

@@ -27,13 +27,17 @@ from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages
 from recordings.viz import write_views
 
+# In a recording the units' blocks can lie further apart than live (the recorder takes them
+# in as the units' readouts deliver, up to ~70 volumes apart on 2 cores); memory allows more.
+OFFLINE_MAX_PENDING = 256
+
 
 def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str | None = None) -> dict[str, int]:
     """Returns counts: volumes processed, localizations, sync problems by code."""
     cfg = recorded_config(src)
     s = cfg.name
     pipeline = Pipeline(cfg, backend)
-    assembler = VolumeAssembler(tuple(u.name for u in cfg.units))
+    assembler = VolumeAssembler(tuple(u.name for u in cfg.units), OFFLINE_MAX_PENDING)
     rf_keys = {topics.rf(s, u.name) for u in cfg.units}
     results = {topics.volume(s, "bmode"), topics.volume(s, "iq"), topics.motion(s), topics.loc(s)}
     sequencer = Sequencer()

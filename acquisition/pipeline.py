@@ -119,8 +119,8 @@ class Pipeline:
             return [], {"dropped_volumes": len(block)}
         seq, p = self.cfg.sequence, self.cfg.processing
         stack = np.stack([m.iq for m in block])
-        if p.clutter == "median":
-            filtered_volumes, info = clutter.median_clutter_filter(stack), {"clutter": "median"}
+        if p.clutter == "robust":
+            filtered_volumes, info = clutter.robust_clutter_filter(stack), {"clutter": "robust"}
         else:
             f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
             filtered_volumes, info = f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}

@@ -90,9 +90,13 @@ class ProcessingNode:
             self._problem(p.code, p.message)
 
     def _problem(self, code: str, message: str) -> None:
+        """Count it; raise an event for the 1st, 10th, 100th, ... of each kind (a unit
+        that lags could otherwise flood the session with one event per volume)."""
         with self._cv:
             self.counts[code] += 1
-        self.node.event("warning", code, message)
+            n = self.counts[code]
+        if n in (1, 10, 100) or (n >= 1000 and n % 1000 == 0):
+            self.node.event("warning", code, message if n == 1 else f"{message} ({n} so far)")
 
     # ---------------------------------------------------------------- worker
     def _work(self) -> None:

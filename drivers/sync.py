@@ -14,6 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# How many newer volumes a half waits for its partner: the two units' readouts drift
+# apart by tens of volumes under back-pressure (55 seen in a paper session on 2 cores).
+# The bound is memory: 64 x 3.5 MB of paper-sequence halves at most.
+DEFAULT_MAX_PENDING = 64
+
 
 @dataclass(frozen=True)
 class SyncProblem:
@@ -32,7 +37,7 @@ class _Pending:
 class VolumeAssembler:
     """Feed blocks with :meth:`add`; complete volumes and problems come back."""
 
-    def __init__(self, units: tuple[str, ...], max_pending: int = 8):
+    def __init__(self, units: tuple[str, ...], max_pending: int = DEFAULT_MAX_PENDING):
         if max_pending < 1:
             raise ValueError(f"max_pending: must be at least 1, got {max_pending}")
         self.units = tuple(units)

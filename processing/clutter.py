@@ -19,6 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.blas import zherk
 
+ROBUST_K = 3.0  # samples within k sigma of the tissue value belong to it
+ROBUST_ITERATIONS = 2
+ROBUST_CANDIDATES = 5  # smallest-magnitude samples tried as the tissue value
 GRAM_BLOCK_VOXELS = 16384  # voxels converted to complex128 at a time (n_t x 16384 x 16 B = 26 MB at n_t = 100)
 
 
@@ -104,20 +107,43 @@ def svd_clutter_filter(ensemble: np.ndarray, low: int | None = None, high: int |
     return ClutterFiltered(filtered.reshape(ensemble.shape), s, low, high)
 
 
-def median_clutter_filter(ensemble: np.ndarray) -> np.ndarray:
-    """Subtract each voxel's temporal median (real and imaginary parts): the still-tissue
-    estimate that slow microbubbles do not bias.
+def robust_clutter_filter(ensemble: np.ndarray, k: float = ROBUST_K, iterations: int = ROBUST_ITERATIONS) -> np.ndarray:
+    """Subtract each voxel's still-tissue value, estimated robustly: for slow flow.
 
-    For tissue that is still across the ensemble (a fixed probe, or volumes resampled on
-    the reference frame by their motion estimates) the tissue is one constant per voxel.
-    The SVD's first component estimates it by the temporal mean, which includes the
-    bubbles passing the voxel: a bubble that dwells a fraction q of the ensemble in a
-    resolution cell keeps (1 - q) of its amplitude and leaves a ghost of -q along its whole
-    track (q ~ 0.3 for the paper's 3 mm/s vessel over 1 s). The median ignores a bubble
-    as long as q < 1/2. Returns complex64 of the ensemble's shape.
+    Tissue that is still across the ensemble (a fixed probe, or volumes resampled on the
+    reference frame by their motion estimates) is one constant per voxel, plus noise. The
+    SVD's first component estimates it by the temporal mean, which includes the bubbles
+    passing: a bubble that dwells a fraction q of the ensemble in a resolution cell keeps
+    (1 - q) of its amplitude and leaves a ghost of -q along its whole track (q ~ 0.3 for
+    the paper's 3 mm/s vessel over 1 s, ~0.5 in its sub-wavelength S jog, where the track
+    folds inside one cell). Here the tissue value is the mode of the voxel's time series,
+    the tight cluster of still samples, found among a few candidates (the temporal median,
+    right while q < 1/2, and the ROBUST_CANDIDATES samples of smallest magnitude, one of
+    which is tissue alone where a bright bubble lingers; a bubble crossing the tissue's
+    phase can make one sample smaller still) as the one with the most samples within
+    ``k`` sigma, then refined ``iterations`` times as the mean of the samples within
+    ``k`` sigma. sigma is the
+    ensemble's residual scale about the median, read as a Rayleigh median (the
+    residuals are noise and motion-compensation jitter nearly everywhere).
+
+    ensemble : complex [n_t, nx, ny, nz]. Returns complex64 of the same shape.
     """
     x = np.asarray(ensemble)
     if x.ndim != 4 or not np.iscomplexobj(x):
         raise ValueError(f"ensemble: expected complex [n_t, nx, ny, nz], got {x.dtype} {x.shape}")
-    background = np.median(x.real, axis=0) + 1j * np.median(x.imag, axis=0)
-    return (x - background[None]).astype(np.complex64)
+    n_t = x.shape[0]
+    flat = x.reshape(n_t, -1).astype(np.complex64, copy=False)
+    median = (np.median(flat.real, axis=0) + 1j * np.median(flat.imag, axis=0)).astype(np.complex64)
+    reach = k * float(np.median(np.abs(flat - median))) / np.sqrt(np.log(2.0))
+    columns = np.arange(flat.shape[1])
+    background, best = median, np.count_nonzero(np.abs(flat - median) < reach, axis=0)
+    for row in np.argpartition(np.abs(flat), min(ROBUST_CANDIDATES, n_t) - 1, axis=0)[:ROBUST_CANDIDATES]:
+        candidate = flat[row, columns]
+        support = np.count_nonzero(np.abs(flat - candidate) < reach, axis=0)
+        better = support > best
+        background, best = np.where(better, candidate, background), np.where(better, support, best)
+    for _ in range(iterations):
+        near = np.abs(flat - background) < reach
+        count = near.sum(axis=0)
+        background = np.where(count > 0, np.where(near, flat, 0).sum(axis=0) / np.maximum(count, 1), background)
+    return (flat - background[None]).reshape(x.shape).astype(np.complex64)

@@ -117,6 +117,32 @@ def _axis_fit(env, ix, iy, iz, axis, profile):
 
 
 @nb.njit(cache=True, fastmath=True)
+def _log_parabola_crossing(e0, e1, e2, level):
+    """Where, in [0, 1] samples after e0, the edge through e0 < level <= e1 crosses level.
+
+    The log envelope of a Gaussian-like echo is a parabola: through (0, 1, 2) it gives the
+    crossing without the bias a straight line has on the convex foot of the edge (about
+    -6 um on the paper's 100 um axial voxels). Falls back to the straight line when the
+    three samples are not log-concave or a sample is not positive.
+    """
+    lin = (level - e0) / (e1 - e0)
+    if e0 <= 0.0 or e1 <= 0.0 or e2 <= 0.0:
+        return lin
+    y0, y1, y2, t = np.log(e0), np.log(e1), np.log(e2), np.log(level)
+    a = 0.5 * (y2 - 2.0 * y1 + y0)
+    b = y1 - y0 - a
+    if a >= 0.0:
+        return lin
+    disc = b * b - 4.0 * a * (y0 - t)
+    if disc < 0.0:
+        return lin
+    u = (-b + np.sqrt(disc)) / (2.0 * a)  # the rising branch's root (a < 0: the smaller root)
+    if u < 0.0 or u > 1.0:
+        u = (-b - np.sqrt(disc)) / (2.0 * a)
+    return u if 0.0 <= u <= 1.0 else lin
+
+
+@nb.njit(cache=True, fastmath=True)
 def _refine_peaks(env, peaks, half_window, fraction):
     """Sub-voxel (x, y, z-onset) voxel coordinates and peak amplitude of each peak.
 
@@ -143,10 +169,9 @@ def _refine_peaks(env, peaks, half_window, fraction):
             k -= 1
         if k < 0:
             continue  # leading edge outside the volume
-        lo, hi = env[ix, iy, k], env[ix, iy, k + 1]
         out[p, 0] = ix + ux
         out[p, 1] = iy + uy
-        out[p, 2] = k + (level - lo) / (hi - lo)
+        out[p, 2] = k + _log_parabola_crossing(env[ix, iy, k], env[ix, iy, k + 1], env[ix, iy, k + 2], level)
         out[p, 3] = np.exp(log_z + (log_x - fit0_x) + (log_y - fit0_y))
         ok[p] = True
     return out, ok

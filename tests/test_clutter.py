@@ -110,3 +110,30 @@ def test_bad_cutoffs_are_refused(ensemble, low, high):
 def test_a_real_ensemble_is_refused():
     with pytest.raises(ValueError, match="ensemble"):
         svd_clutter_filter(np.zeros((8, 2, 2, 2), np.float32))
+
+
+def test_robust_filter_keeps_a_lingering_bubble_that_the_svd_ghosts():
+    """Still speckle, and a bright point creeping laterally (no phase change) by 0.3 voxel
+    a frame: the voxels in the middle of its track hold more than 1 % of it in about half
+    of the 64 frames (as the paper's S-vessel bubbles in the jog), so the SVD's first
+    component (the temporal mean) absorbs a fifth of it and leaves a ghost along the
+    track, while the robust still-tissue estimate does not."""
+    from processing.clutter import robust_clutter_filter
+
+    rng = np.random.default_rng(5)
+    n_t = 64
+    tissue = complex_normal(rng, SHAPE, 100.0)
+    track = np.stack([2.0 + 0.3 * np.arange(n_t), np.full(n_t, 12.3), np.full(n_t, 40.4)], axis=1)
+    bubble = np.stack([point_volume(c) * (1000.0 / BUBBLE_PEAK) for c in track])  # 20 dB over the speckle
+    x = tissue[None] + bubble + complex_normal(rng, (n_t, *SHAPE), NOISE_RMS)
+    robust = robust_clutter_filter(x)
+    svd = svd_clutter_filter(x, 1, None).ensemble
+    err_robust = np.abs(robust - bubble).max() / 1000.0
+    err_svd = np.abs(svd - bubble).max() / 1000.0
+    assert err_robust < 0.03  # the bubble kept to 3 % of its peak, tissue gone
+    assert err_svd > 0.15  # the mean took a sixth of it or more (and left the ghost)
+    k = n_t // 2
+    peak = np.array(np.unravel_index(np.argmax(np.abs(robust[k])), SHAPE))
+    assert np.abs(peak - track[k]).max() <= 1.0
+    with pytest.raises(ValueError, match="ensemble:"):
+        robust_clutter_filter(np.zeros(SHAPE, np.complex64))

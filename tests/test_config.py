@@ -513,7 +513,7 @@ def test_explicit_elements_with_a_spiral_layout_are_a_contradiction(validate):
         ('motion = "affine"', 'motion = "rigid-ish"', "processing.motion", ("two-stage",)),
         ("voxel_m = [1.5e-4, 1.5e-4, 1.0e-4]", "voxel_m = [1.5e-4, 1.0e-4]", "processing.voxel_m", ("expected 3 values",)),
         ('motion = "affine"', 'motion = "affine"\nsvd_cutoff = [3, 2]', "processing.svd_cutoff", ("first kept",)),
-        ('motion = "affine"', 'motion = "affine"\nsvd_ensemble = 32\nsvd_cutoff = [2, 40]', "processing.svd_cutoff", ("svd_ensemble = 32",)),
+        ("svd_ensemble = 333", "svd_ensemble = 32\nsvd_cutoff = [2, 40]", "processing.svd_cutoff", ("svd_ensemble = 32",)),
         ('motion = "affine"', 'motion = "affine"\nbackend = "opencl"', "processing.backend", ("cuda",)),
     ],
 )

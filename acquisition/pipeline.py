@@ -6,7 +6,8 @@ its B-mode, the probe's motion (stage 1 rigid, optionally stage 2 B-spline on to
 With motion correction the IQ volume is then resampled on the reference frame
 (:func:`processing.motion.warp_to_reference`), so that tissue stays still across the
 ensemble and the clutter filter's first components hold it however the probe moves.
-Per ensemble of ``processing.svd_ensemble`` volumes: the SVD clutter filter, then
+Per ensemble of ``processing.svd_ensemble`` volumes: the clutter filter (SVD, or the
+robust still-tissue estimate for slow flow), then
 microbubble localization in each filtered volume; each localization is given in its
 volume's probe frame and in the reference frame (through stage 2 where it ran).
 Without motion correction both are the probe frame's, and the filter sees the moving
@@ -24,7 +25,7 @@ from processing import clutter, localization, motion
 from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from processing.transforms import apply_pose, invert_pose
 
-MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too few volumes for the SVD)
+MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too few volumes to tell tissue from flow)
 
 
 def processing_grid(cfg: SessionConfig) -> VolumeGrid:

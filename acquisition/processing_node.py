@@ -6,7 +6,9 @@ equal ``trigger_ns``: :class:`drivers.sync.VolumeAssembler`), and runs the sessi
 (and ``volume/iq``), ``motion``, ``loc`` and its ``status``.
 
 It never holds the acquisition back: the subscriber callback only checks, copies and
-pairs; assembled volumes wait in a queue of QUEUE_VOLUMES, and when the worker falls
+pairs (the numerical kernels release the GIL, so it runs while the worker computes: a
+callback kept waiting would stall the publishing units through BLOCK congestion);
+assembled volumes wait in a queue of QUEUE_VOLUMES, and when the worker falls
 behind the oldest waiting volume is skipped (counted, and reported as the processed
 rate). Motion is estimated for every volume the worker takes, warm-started from the
 previous one, so it stays online at the processed rate; the clutter filter runs on

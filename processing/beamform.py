@@ -111,7 +111,7 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
     return baseband.astype(np.complex64), fs_hz / decimation
 
 
-@nb.njit(parallel=True, fastmath=True, cache=True)
+@nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _das(iq_re, iq_im, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z, out_re, out_im):
     n_tx, n_el, n_iq = iq_re.shape
     nx, ny, nz = xs.size, ys.size, zs.size

@@ -142,7 +142,7 @@ def _log_parabola_crossing(e0, e1, e2, level):
     return u if 0.0 <= u <= 1.0 else lin
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, nogil=True)
 def _refine_peaks(env, peaks, half_window, fraction):
     """Sub-voxel (x, y, z-onset) voxel coordinates and peak amplitude of each peak.
 

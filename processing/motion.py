@@ -426,7 +426,7 @@ def _trilinear(volume, u, v, w):
     return c0 + fu * (c1 - c0), True
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, nogil=True)
 def _rigid_pass(moving, a, points, values, jac, acc, sampled):
     """One Gauss-Newton pass: moving sampled at ``a @ [p, 1]`` (voxel index), sums into acc.
 
@@ -469,7 +469,7 @@ def _rigid_pass(moving, a, points, values, jac, acc, sampled):
     acc[6], acc[7], acc[8] = si, sii, sir
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, nogil=True)
 def _sample_volumes(stack, coords, out, inside):
     for s in range(coords.shape[0]):
         for c in range(stack.shape[0]):
@@ -551,7 +551,7 @@ def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wave
     return out
 
 
-@nb.njit(parallel=True, fastmath=True, cache=True)
+@nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _warp(base, origin, spacing, inv, wavenumber, out):
     nx, ny, nz = base.shape
     for ix in nb.prange(nx):

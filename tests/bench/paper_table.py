@@ -1,6 +1,6 @@
 """The paper's table (Harput et al. 2018) from our own simulator, through the whole system.
 
-    python tests/bench/paper_table.py [--out out/table] [--volumes N]
+    python tests/bench/paper_table.py [--out out/table]
 
 Three sessions of the shipped paper config: no probe motion; handheld motion without
 correction; handheld motion with correction. Each runs the live path (`ulaop acquire`:

@@ -24,3 +24,19 @@ def test_transport_benchmark():
 
     result = main(["--blocks", "200"])
     assert result["zenoh_shm_1"]["lost"] == 0 and result["zenoh_shm_0"]["lost"] == 0
+
+
+def test_motion_benchmark():
+    from tests.bench.bench_motion import main
+
+    results = main([])
+    assert results["ours"]["err_rms_um"] < results["skimage phase_cross_correlation"]["err_rms_um"]
+
+
+def test_paper_table(tmp_path):
+    """The three sessions of docs/results.md (about 20 minutes on 2 cores once rendered)."""
+    from tests.bench.paper_table import main
+
+    no_motion, uncorrected, corrected = main(["--out", str(tmp_path)])
+    assert corrected["recall"] >= 0.8 and corrected["precision"] >= 0.9
+    assert uncorrected["mean_um"] > 3 * corrected["mean_um"]  # the artefact, and its correction

@@ -76,6 +76,7 @@ def run_demo(cfg: SessionConfig, config_path: Path, out: Path) -> int:
         "",
         "Replay it with `ulaop replay`, inspect it with `ulaop info`, export it with `ulaop export`, report any processed recording with `ulaop report`.",
         "",
+        "",
     ]
     index = report / "index.md"
     index.write_text("\n".join(lines) + index.read_text())

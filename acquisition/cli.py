@@ -189,6 +189,9 @@ def cmd_process(args) -> int:
     with open_session(args.listen, args.connect) as z:
         if cfg is None:
             cfg = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
+            if cfg is None and stop.is_set():
+                print(f"process --session {args.session}: stopped before the session's config arrived", file=sys.stderr)
+                return 0
             if cfg is None:
                 raise UsageError(f"process --session {args.session}: no config from the session within {CONFIG_WAIT_S:g} s (is its master driver or a replay running?)")
         node = ProcessingNode(z, cfg, args.iq)

@@ -2,7 +2,9 @@
 
 Frames are republished byte for byte on their recorded keys (``--session NEW`` moves them
 to another session's keys, rewriting only the header's session name). The recorded config
-is also served by a queryable, as the master's driver does live.
+is served by a queryable from the start, as the master's driver does live, so a
+processing node that needs the config before it subscribes to the channel data has it
+before the first block is sent.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from pathlib import Path
 
 from acquisition.network import open_session
 from acquisition.node import Node
+from acquisition.config import UNIT_NAMES
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import frame_messages, paced, renamed
@@ -21,14 +24,16 @@ SUBSCRIBER_WAIT_S = 10.0  # for a consumer's subscription to reach the new publi
 
 def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
-    messages = list(_session_of(path))
-    session = new_session or messages[0]
+    recorded = next(_session_of(path))
+    session = new_session or recorded
     with open_session(listen, connect) as z:
         node = Node(z, session, "replay")
-        config_frames: list[bytes] = []
+        config_frames = [renamed(c, new_session) if new_session else c for c in _recorded_config(path, recorded)]
         queryable = z.declare_queryable(topics.config(session), lambda q: [q.reply(q.key_expr, c) for c in config_frames[:1]])
-        # the recorded keys are all under the session: one subscriber match stands for all
-        node.wait_for_subscribers(topics.config(session), SUBSCRIBER_WAIT_S)
+        # Consumers of the session (a recorder, a processing node) take the channel data:
+        # until one subscribes to it, what is sent reaches nobody.
+        for unit in UNIT_NAMES:
+            node.wait_for_subscribers(topics.rf(session, unit), SUBSCRIBER_WAIT_S)
         node.state = "replaying"
         sent = 0
         try:
@@ -38,8 +43,6 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
                 key, data = m.topic, m.data
                 if new_session:
                     key, data = topics.with_session(key, new_session), renamed(data, new_session)
-                if key == topics.config(session):
-                    config_frames.append(data)
                 node.put(key, data)
                 sent += 1
                 node.counters["frames"] = sent
@@ -50,6 +53,17 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
             node.close()
     print(f"{path}: {sent} frames replayed on session {session!r}")
     return 0
+
+
+def _recorded_config(path: Path, session: str) -> list[bytes]:
+    """The session's config frame, if it was recorded (it comes before the channel data)."""
+    data_prefix = topics.rf(session, "")
+    for m in frame_messages(iter_frames(path)):
+        if m.topic == topics.config(session):
+            return [m.data]
+        if m.topic.startswith(data_prefix):
+            return []
+    return []
 
 
 def _session_of(path: Path):

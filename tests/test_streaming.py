@@ -320,3 +320,18 @@ def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_pat
         assert np.abs((np.asarray(m["matrix"]) - np.eye(4)) @ corners.T).max() < 15e-6
     assert inspect(out).lost == 0
     assert "live" in stdout and "skipped" in stdout
+
+
+def test_processing_node_on_a_replayed_session_gets_its_config_from_the_session(tmp_path, env):
+    rec = tmp_path / "s.mcap"
+    p = ulaop("acquire", str(QUICK), "--out", str(rec), "--listen", free_endpoint(), env=env)
+    assert p.wait(timeout=180) == 0, p.stderr.read()
+    ep = free_endpoint()
+    node = ulaop("process", "--session", "quick", "--listen", ep, env=env)
+    rep = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
+    assert rep.wait(timeout=120) == 0, rep.stderr.read()
+    time.sleep(5.0)
+    node.send_signal(signal.SIGINT)
+    stdout, stderr = node.communicate(timeout=120)
+    assert node.returncode == 0, stderr
+    assert "of 6 volumes processed" in stdout  # every volume paired, processed or skipped

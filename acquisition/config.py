@@ -20,7 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.settings import MASTER_CLOCK_HZ, FaultSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.settings import MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers import safety
 from processing import acoustics, probe
 
 SCENES = ("points", "wire", "speckle", "paper")
@@ -30,7 +31,7 @@ N_CHANNELS = 256
 SESSION_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # it becomes a zenoh key segment
 COMPRESSIONS = ("lz4", "zstd", "none")
 MOTION_MODES = ("affine", "two-stage", "none")  # the motion frame's stage (SPEC section 4)
-TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "faults")
+TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "link", "faults")
 
 
 class ConfigError(ValueError):
@@ -93,6 +94,7 @@ class SessionConfig:
     network: NetworkSettings
     recording: RecordingSettings
     faults: FaultSettings
+    link: LinkSettings = LinkSettings()  # absent from recordings made before the link budget
 
     def unit(self, name: str) -> UnitSettings:
         for u in self.units:
@@ -160,6 +162,7 @@ _TYPES: dict[tuple[str, str], Any] = {
     ("SessionConfig", "network"): NetworkSettings,
     ("SessionConfig", "recording"): RecordingSettings,
     ("SessionConfig", "faults"): FaultSettings,
+    ("SessionConfig", "link"): LinkSettings,
 }
 
 
@@ -279,6 +282,13 @@ def _unit_volume(v):
     return (v[0], _integer(v[1]))
 
 
+def _unit_volume_s(v):
+    v = _list_of(lambda x: x)(v)
+    if len(v) != 3 or _string(v[0]) not in UNIT_NAMES or not 0 < _number(v[2]) <= 60:
+        raise ValueError(f'expected ["A"|"B", volume, seconds (0..60)], got {list(v)!r}')
+    return (v[0], _integer(v[1]), _number(v[2]))
+
+
 def _unit_volume_n(v):
     v = _list_of(lambda x: x)(v)
     if len(v) != 3 or _string(v[0]) not in UNIT_NAMES:
@@ -337,6 +347,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         max_voltage_v=t.get("max_voltage_v", _number, 50.0, lambda v: v > 0),
         element_width_m=t.get("element_width_m", _number, 0.9 * pitch, lambda v: 0 < v <= pitch),
         tx_sensitivity_pa_per_v=t.get("tx_sensitivity_pa_per_v", _number, 5.0e3, lambda v: v > 0),
+        max_prf_hz=t.get("max_prf_hz", _number, ProbeSettings.max_prf_hz, lambda v: v > 0),
     )
     t.finish()
 
@@ -376,6 +387,9 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         serial = t.get("serial", _string, None)
         if backend == "usb" and serial is None:
             raise t.error("serial", "required for backend = \"usb\" (the unit is found by its serial number)")
+        virtual = t.get("virtual_device", _boolean, False)
+        if virtual and backend != "usb":
+            raise t.error("virtual_device", "applies to backend = \"usb\" only (it stands in for the hardware at the USB boundary)")
         if "elements" in t.data:
             unit_elements = t.get("elements", _list_of(_integer))
         else:
@@ -389,6 +403,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
                 serial=serial,
                 clock_offset_ns=t.get("clock_offset_ns", _number, 0.0),
                 clock_drift_ppm=t.get("clock_drift_ppm", _number, 0.0, lambda v: abs(v) < 1e4),
+                virtual_device=virtual,
             )
         )
         t.finish()
@@ -442,6 +457,15 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     recording = RecordingSettings(compression=t.get("compression", _choice(*COMPRESSIONS), "lz4"))
     t.finish()
 
+    t = root.table("link")
+    d = LinkSettings()
+    link = LinkSettings(
+        mode=t.get("mode", _choice("auto", *MODES), d.mode),
+        bandwidth_bytes_s=t.get("bandwidth_bytes_s", _number, d.bandwidth_bytes_s, lambda v: v > 0),
+        memory_bytes=t.get("memory_bytes", _number, d.memory_bytes, lambda v: v > 0),
+    )
+    t.finish()
+
     t = root.table("faults")
     faults = FaultSettings(
         drop=t.get("drop", _list_of(_unit_volume), ()),
@@ -450,12 +474,14 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         late=t.get("late", _list_of(_unit_volume_n), ()),
         stall=t.get("stall", _list_of(_unit_volume), ()),
         disconnect=t.get("disconnect", _list_of(_unit_volume), ()),
+        replug=t.get("replug", _list_of(_unit_volume_s), ()),
+        overheat=t.get("overheat", _list_of(_unit_volume), ()),
         drift_ppm=t.get("drift_ppm", lambda d: {_choice(*UNIT_NAMES)(k): _number(v) for k, v in _table(d).items()}, {}),
     )
     t.finish()
     root.finish()
 
-    cfg = SessionConfig(name, volumes, probe_settings, sequence, receive, tuple(units), sim, processing, network, recording, faults)
+    cfg = SessionConfig(name, volumes, probe_settings, sequence, receive, tuple(units), sim, processing, network, recording, faults, link)
     validate(cfg, source)
     return cfg
 
@@ -514,8 +540,9 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
     if set(units[0].elements) | set(units[1].elements) != set(probe_s.elements):
         fail("units.B.elements", "units.A.elements and units.B.elements together must be exactly probe.elements")
 
-    if seq.voltage_v > probe_s.max_voltage_v:
-        fail("sequence.voltage_v", f"{seq.voltage_v:g} V exceeds the probe's limit probe.max_voltage_v = {probe_s.max_voltage_v:g} V")
+    problem = safety.sequence_problem(seq, probe_s)
+    if problem:
+        fail(*problem)
     if not seq.angles_rad:
         fail("sequence.angles_deg", "needs at least one transmit")
     sine_limit = acoustics.grating_lobe_free_sine(probe_s.pitch_m, seq.center_frequency_hz, seq.sound_speed_m_s)
@@ -553,6 +580,16 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
             "sequence.prf_hz",
             f"{seq.prf_hz:g} Hz is too high for receive.depth_m up to {cfg.receive.depth_m[1] * 1e3:g} mm: one event (round trip + firing delays) takes {event * 1e6:.1f} us, 1/PRF is {1e6 / seq.prf_hz:.1f} us (max {1.0 / event:.0f} Hz)",
         )
+    try:
+        acquisition_mode(cfg)
+    except ValueError as exc:
+        fail("link.mode", str(exc))
+
+
+def acquisition_mode(cfg: SessionConfig) -> str:
+    """``stream`` or ``burst``: how this session's channel data leave the units."""
+    fig = derived_figures(cfg)
+    return cfg.link.choose(fig["rate_per_unit_bytes_s"], fig["session_bytes"] / len(cfg.units))
 
 
 # --------------------------------------------------------------------------- derived figures

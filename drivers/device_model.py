@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.interface import Block, DeviceLost, UnitState, UnitStateError, UnitStatus
-from drivers.settings import FaultSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers import safety
+from drivers.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus
+from drivers.settings import MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.sim_cache import RenderedSession
 from drivers.trigger import TriggerLine
 from recordings.frame import crc32
@@ -28,27 +29,50 @@ ALLOWED = {
     "arm": (S.CONFIGURED, S.STOPPED),
     "start": (S.ARMED,),
     "read": (S.RUNNING, S.STOPPED),
-    "stop": (S.ARMED, S.RUNNING, S.STOPPED),
+    "stop": (S.ARMED, S.RUNNING, S.STOPPED, S.FAULT),
 }
 NEXT = {"configure": S.CONFIGURED, "arm": S.ARMED, "start": S.RUNNING, "stop": S.STOPPED}
 UNIT_TEMPERATURE_C = 38.0  # a healthy unit's front-end temperature
+OVERHEAT_TEMPERATURE_C = 61.5  # what an ``overheat`` fault drives it to
+
+
+class EndpointStall(Exception):
+    """The data endpoint stalled (a USB device halts it; the host must clear the halt)."""
+
+
+class LinkDown(Exception):
+    """The host link (the USB cable) is out until ``until`` (monotonic s); the unit keeps
+    acquiring into its memory meanwhile."""
+
+    def __init__(self, message: str, until: float):
+        super().__init__(message)
+        self.until = until
 
 
 class UnitStateMachine:
     def __init__(self, name: str):
         self.name = name
         self.state = S.IDLE
+        self.faults: tuple[str, ...] = ()
+
+    def trip(self, fault: str) -> None:
+        """The unit stops transmitting and latches the fault until it is closed."""
+        self.state = S.FAULT
+        self.faults += (fault,)
 
     def check(self, command: str) -> None:
         if self.state is S.DISCONNECTED:
             raise DeviceLost(f"unit {self.name}: disconnected")
+        if self.state is S.FAULT and command != "stop":
+            raise UnitFault(f"unit {self.name}: in fault ({', '.join(self.faults)}), stopped")
         if self.state not in ALLOWED[command]:
             order = {"arm": "configure it first", "start": "arm it first", "read": "start it first"}.get(command, "")
             raise UnitStateError(f"unit {self.name}: cannot {command} in state {self.state.value}" + (f" ({order})" if order else ""))
 
     def advance(self, command: str) -> None:
         self.check(command)
-        self.state = NEXT.get(command, self.state)
+        if self.state is not S.FAULT:  # a stop leaves a tripped unit in fault
+            self.state = NEXT.get(command, self.state)
 
 
 @dataclass
@@ -60,8 +84,9 @@ class _Pending:
 class SimulatedHardware:
     """One simulated unit: the device side that a driver (in-process or over USB) talks to."""
 
-    def __init__(self, name: str, rendered: RenderedSession, trigger: TriggerLine, faults: FaultSettings = FaultSettings()):
+    def __init__(self, name: str, rendered: RenderedSession, trigger: TriggerLine, faults: FaultSettings = FaultSettings(), memory_bytes: float = LinkSettings.memory_bytes):
         self.name = name
+        self.memory_bytes = memory_bytes
         self.machine = UnitStateMachine(name)
         self.rendered = rendered
         self.trigger = trigger
@@ -69,6 +94,10 @@ class SimulatedHardware:
         self.unit: UnitSettings | None = None
         self.sequence: SequenceSettings | None = None
         self.volumes = 0
+        self.mode = "stream"
+        self.temperature_c = UNIT_TEMPERATURE_C
+        self._link_down_until = 0.0  # monotonic time the cable is back
+        self._replugged: set[int] = set()
         self._next_volume = 0  # next block the unit will acquire
         self._delivered = 0
         self._ready: deque[Block] = deque()
@@ -80,16 +109,20 @@ class SimulatedHardware:
     def state(self) -> UnitState:
         return self.machine.state
 
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int) -> None:
+    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
         self.machine.check("configure")
         if unit.name != self.name:
             raise UnitStateError(f"unit {self.name}: was given the settings of unit {unit.name}")
-        if sequence.voltage_v > probe.max_voltage_v:
-            raise UnitStateError(f"unit {self.name}: refuses {sequence.voltage_v:g} V, above the probe's {probe.max_voltage_v:g} V")
+        safety.check_sequence(self.name, sequence, probe)  # the firmware's own check
+        if mode not in MODES:
+            raise UnitStateError(f"unit {self.name}: unknown acquisition mode {mode!r}")
+        session_bytes = volumes * sequence.n_tx * 256 * sequence.n_samples * 2
+        if mode == "burst" and session_bytes > self.memory_bytes:
+            raise UnitStateError(f"unit {self.name}: burst of {session_bytes / 1e9:.3g} GB does not fit its {self.memory_bytes / 1e9:.3g} GB memory")
         shape = self.rendered.rf[self.name].shape
         if volumes > shape[0] or shape[1:] != (sequence.n_tx, 256, sequence.n_samples):
             raise UnitStateError(f"unit {self.name}: sequence does not match the simulated session ({shape[0]} volumes of {shape[1:]})")
-        self.unit, self.sequence, self.volumes = unit, sequence, volumes
+        self.unit, self.sequence, self.volumes, self.mode = unit, sequence, volumes, mode
         self.machine.advance("configure")
 
     def arm(self) -> None:
@@ -97,7 +130,8 @@ class SimulatedHardware:
         self._next_volume = self._delivered = 0
         self._ready.clear()
         self._late.clear()
-        self._stalled.clear()  # a stall fault happens once per run
+        self._stalled.clear()  # a stall or replug fault happens once per run
+        self._replugged.clear()
         if not self.unit.is_master:
             self.trigger.slave_armed(True)
         self.machine.advance("arm")
@@ -121,11 +155,22 @@ class SimulatedHardware:
     def disconnect(self) -> None:
         self.machine.state = S.DISCONNECTED
 
+    def link_up(self) -> bool:
+        """False while a ``replug`` fault has the cable out."""
+        return time.monotonic() >= self._link_down_until
+
     # ------------------------------------------------------------------ data
     def next_block(self, timeout_s: float) -> Block | None:
-        """The next block from the unit's memory, waiting up to ``timeout_s`` for it."""
+        """The next block from the unit's memory, waiting up to ``timeout_s`` for it.
+
+        Raises EndpointStall (once per ``stall`` fault), LinkDown (while a ``replug``
+        fault has the cable out), DeviceLost, UnitFault."""
         self.machine.check("read")
         deadline = time.monotonic() + timeout_s
+        if not self.link_up():
+            raise LinkDown(f"unit {self.name}: link down", self._link_down_until)
+        if self.mode == "burst" and not self.trigger.wait_fired(self._events(self.volumes - 1)[-1] + 1, timeout_s):
+            return None  # a burst is downloaded once the whole session is in memory
         while not self._ready:
             if self._next_volume >= self.volumes:
                 self._flush_late()
@@ -134,9 +179,16 @@ class SimulatedHardware:
             if (self.name, volume) in self.faults.disconnect:
                 self.disconnect()
                 raise DeviceLost(f"unit {self.name}: disconnected at volume {volume}")
+            if (self.name, volume) in self.faults.overheat:
+                self._overheat(volume)
+            replug = [s for (u, v, s) in self.faults.replug if (u, v) == (self.name, volume)]
+            if replug and volume not in self._replugged:
+                self._replugged.add(volume)
+                self._link_down_until = time.monotonic() + replug[0]
+                raise LinkDown(f"unit {self.name}: link down at volume {volume}", self._link_down_until)
             if (self.name, volume) in self.faults.stall and volume not in self._stalled:
-                self._stalled.add(volume)  # the data endpoint stalls once: nothing this read
-                return None
+                self._stalled.add(volume)  # the data endpoint stalls once
+                raise EndpointStall(f"unit {self.name}: data endpoint stalled at volume {volume}")
             block = self._acquire(volume, max(0.0, deadline - time.monotonic()))
             if block is None:
                 return None
@@ -155,10 +207,29 @@ class SimulatedHardware:
         self._delivered += 1
         return self._ready.popleft()
 
+    def exhausted(self) -> bool:
+        """Every block this run will produce has been delivered."""
+        if self._ready or self._late:
+            return False
+        return self._next_volume >= self.volumes or not self.trigger.will_fire(self._events(self._next_volume)[-1] + 1)
+
+    def _overheat(self, volume: int) -> None:
+        self.temperature_c = OVERHEAT_TEMPERATURE_C
+        self.machine.trip("over_temperature")
+        if self.unit.is_master:
+            self.trigger.stop()  # no more triggers: the slave's acquisition ends too
+        raise UnitFault(f"unit {self.name}: over-temperature ({self.temperature_c:.1f} C, limit {safety.MAX_TEMPERATURE_C:g} C) at volume {volume}; stopped transmitting")
+
+    def _events(self, volume: int) -> list[int]:
+        """The master events at which this unit fires the transmits of its ``volume``:
+        a unit counts its own events, so a slave that missed a trigger fires late."""
+        first = volume * self.sequence.n_tx
+        return [first + i if self.unit.is_master else self.trigger.slave_event(first + i) for i in range(self.sequence.n_tx)]
+
     def _acquire(self, volume: int, timeout_s: float) -> Block | None:
         n_tx = self.sequence.n_tx
         first = volume * n_tx
-        events = [first + i if self.unit.is_master else self.trigger.slave_event(first + i) for i in range(n_tx)]
+        events = self._events(volume)
         if not self.trigger.wait_fired(events[-1] + 1, timeout_s):
             return None
         data = np.empty((n_tx, 256, self.sequence.n_samples), np.int16)
@@ -210,5 +281,6 @@ class SimulatedHardware:
             volumes_acquired=max(self._next_volume, fired_volumes),
             blocks_delivered=self._delivered,
             backlog=waiting + len(self._ready) + len(self._late),
-            temperature_c=UNIT_TEMPERATURE_C,
+            temperature_c=self.temperature_c,
+            faults=self.machine.faults,
         )

@@ -83,8 +83,11 @@ class UnitDriver(abc.ABC):
     name: str
 
     @abc.abstractmethod
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int) -> None:
-        """Load the validated sequence and receive settings (idle or stopped -> configured)."""
+    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
+        """Check the sequence against the probe's limits (:mod:`drivers.safety`), then load
+        it and the receive settings (idle or stopped -> configured). ``mode``: "stream"
+        (blocks as they are acquired) or "burst" (the whole session into the unit's
+        memory first). Nothing that was not checked here can be armed."""
 
     @abc.abstractmethod
     def arm(self) -> None:

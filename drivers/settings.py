@@ -24,6 +24,7 @@ class ProbeSettings:
     max_voltage_v: float
     element_width_m: float
     tx_sensitivity_pa_per_v: float  # peak pressure in the field per volt of drive
+    max_prf_hz: float = 10000.0  # the probe's firing-rate limit (element heating)
 
     def element_positions(self, elements=None) -> np.ndarray:
         """[n, 3] float64 positions (m) of ``elements`` (default: all of the array's)."""
@@ -84,6 +85,7 @@ class UnitSettings:
     serial: str | None = None
     clock_offset_ns: float = 0.0  # this unit's clock minus the master's at the session start
     clock_drift_ppm: float = 0.0  # rate error of this unit's clock against the master's
+    virtual_device: bool = False  # backend "usb" only: a virtual device stands in for the unit
 
     @property
     def is_master(self) -> bool:
@@ -122,8 +124,38 @@ class FaultSettings:
     slave_missed_triggers: tuple[int, ...] = ()  # transmit events the slave does not see
     late: tuple[tuple[str, int, int], ...] = ()  # (unit, volume, n): delivered n volumes late
     stall: tuple[tuple[str, int], ...] = ()  # the data endpoint stalls once at that volume
-    disconnect: tuple[tuple[str, int], ...] = ()  # the unit vanishes at that volume
+    disconnect: tuple[tuple[str, int], ...] = ()  # the unit vanishes at that volume, for good
+    replug: tuple[tuple[str, int, float], ...] = ()  # (unit, volume, s): link down that long, then back
+    overheat: tuple[tuple[str, int], ...] = ()  # the unit overheats at that volume and stops
     drift_ppm: dict = field(default_factory=dict)  # extra clock drift per unit
 
-    def any(self) -> bool:
-        return any((self.drop, self.corrupt, self.slave_missed_triggers, self.late, self.stall, self.disconnect, self.drift_ppm))
+
+MODES = ("stream", "burst")
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """How channel data leave a unit: ``stream`` (live over the link, which must carry the
+    unit's data rate) or ``burst`` (the session into on-board memory, downloaded after)."""
+
+    mode: str = "auto"  # "auto" | "stream" | "burst"
+    bandwidth_bytes_s: float = 4.0e8  # sustained bulk-IN rate per unit (USB 3.0 in practice)
+    memory_bytes: float = 8.0e10  # a ULA-OP 256's on-board acquisition memory
+
+    def choose(self, rate_bytes_s: float, session_bytes: float) -> str:
+        """The mode for a unit producing ``rate_bytes_s`` and ``session_bytes`` in all
+        (``auto``: stream if the link carries it, else burst). ValueError, with the
+        numbers, if the requested mode (or, for auto, neither) fits."""
+        stream_fits = rate_bytes_s <= self.bandwidth_bytes_s
+        burst_fits = session_bytes <= self.memory_bytes
+        stream_why = f"stream needs {rate_bytes_s / 1e9:.3g} GB/s per unit, the link carries {self.bandwidth_bytes_s / 1e9:.3g} GB/s"
+        burst_why = f"burst needs {session_bytes / 1e9:.3g} GB per unit, the unit holds {self.memory_bytes / 1e9:.3g} GB"
+        if self.mode == "stream" and not stream_fits:
+            raise ValueError(stream_why)
+        if self.mode == "burst" and not burst_fits:
+            raise ValueError(burst_why)
+        if self.mode == "auto":
+            if not (stream_fits or burst_fits):
+                raise ValueError(f"fits neither mode: {stream_why}; {burst_why}")
+            return "stream" if stream_fits else "burst"
+        return self.mode

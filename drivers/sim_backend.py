@@ -7,9 +7,12 @@ same model. The driver-side checks (CRC of every block, state errors) are the sa
 
 from __future__ import annotations
 
-from drivers.device_model import SimulatedHardware
+import time
+
+from drivers import safety
+from drivers.device_model import EndpointStall, LinkDown, SimulatedHardware
 from drivers.interface import Block, BlockCorrupt, UnitDriver, UnitState, UnitStatus
-from drivers.settings import FaultSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.sim_cache import RenderedSession
 from drivers.trigger import TriggerLine
 from recordings.frame import crc32
@@ -20,8 +23,9 @@ class SimulatedUnit(UnitDriver):
         self.hardware = hardware
         self.name = hardware.name
 
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int) -> None:
-        self.hardware.configure(unit, sequence, probe, volumes)
+    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
+        safety.check_sequence(self.name, sequence, probe)
+        self.hardware.configure(unit, sequence, probe, volumes, mode)
 
     def arm(self) -> None:
         self.hardware.arm()
@@ -30,7 +34,13 @@ class SimulatedUnit(UnitDriver):
         self.hardware.start()
 
     def read_block(self, timeout_s: float) -> Block | None:
-        block = self.hardware.next_block(timeout_s)
+        try:
+            block = self.hardware.next_block(timeout_s)
+        except EndpointStall:
+            return None  # in process there is no endpoint to halt: the data just wait
+        except LinkDown as down:
+            time.sleep(max(0.0, min(timeout_s, down.until - time.monotonic())))  # nor a cable
+            return None
         if block is not None:
             actual = crc32(block.data)
             if actual != block.crc32:
@@ -44,17 +54,23 @@ class SimulatedUnit(UnitDriver):
         return self.hardware.status()
 
     def close(self) -> None:
-        if self.hardware.state not in (UnitState.DISCONNECTED,):
-            if self.hardware.state in (UnitState.ARMED, UnitState.RUNNING):
+        if self.hardware.state is not UnitState.DISCONNECTED:
+            if self.hardware.state in (UnitState.ARMED, UnitState.RUNNING, UnitState.FAULT):
                 self.hardware.stop()
             self.hardware.disconnect()
 
 
-def simulated_units(units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: str, faults: FaultSettings = FaultSettings(), sync_path=None) -> dict[str, SimulatedUnit]:
-    """Simulated units joined by one trigger line (the sync cable).
+def simulated_hardware(units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: str, faults: FaultSettings = FaultSettings(), sync_path=None, memory_bytes: float = LinkSettings.memory_bytes) -> dict[str, SimulatedHardware]:
+    """Simulated units joined by one trigger line (the sync cable), as the hardware that
+    either backend drives.
 
     ``sync_path``: the file that carries the trigger line between processes, when each
     unit runs in its own driver process (pass that process's unit alone).
     """
     line = TriggerLine(prf_hz, pacing, faults.slave_missed_triggers, shared_path=sync_path)
-    return {u.name: SimulatedUnit(SimulatedHardware(u.name, rendered, line, faults)) for u in units}
+    return {u.name: SimulatedHardware(u.name, rendered, line, faults, memory_bytes) for u in units}
+
+
+def simulated_units(*args, **kwargs) -> dict[str, SimulatedUnit]:
+    """The simulated backend's drivers for :func:`simulated_hardware`'s units."""
+    return {name: SimulatedUnit(hw) for name, hw in simulated_hardware(*args, **kwargs).items()}

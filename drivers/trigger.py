@@ -71,6 +71,12 @@ class TriggerLine:
     def _limit(self) -> int | None:
         return int(self._state[_LIMIT]) if self._state[_EPOCH] else None
 
+    def will_fire(self, n: int) -> bool:
+        """Whether ``n`` triggers will have fired at some point (False once the master
+        stopped short of them)."""
+        limit = self._limit
+        return limit is None or limit >= n
+
     def trigger_ns(self, event: int) -> int:
         """Master-clock time of trigger ``event``."""
         return int(self._state[_EPOCH]) + round(event * self.pri_ns)
@@ -92,8 +98,7 @@ class TriggerLine:
         while True:
             if self.fired() >= n:
                 return True
-            limit = self._limit
-            if limit is not None and limit < n:
+            if not self.will_fire(n):
                 return False
             remaining = deadline - time.monotonic()
             if remaining <= 0:

@@ -19,22 +19,34 @@ import pytest
 
 from acquisition.config import builtin_config_path, parse_config
 from drivers import motion
-from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitState, UnitStateError
-from drivers.settings import FaultSettings
-from drivers.sim_backend import simulated_units
+from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitState, UnitStateError
+from drivers.settings import FaultSettings, LinkSettings
+from drivers.safety import MAX_TEMPERATURE_C
+from drivers.sim_backend import simulated_hardware, simulated_units
+from drivers.usb_backend import UsbUnit
+from drivers.virtual_usb import VirtualBus
 
 READ_TIMEOUT_S = 2.0  # generous: a healthy read in these tests waits at most a few ms
+RECONNECT_TIMEOUT_S = 1.0  # the USB driver's wait for a unit that left the bus
 
 
 # --------------------------------------------------------------------------- backends
-def _sim_backend(cfg, rendered, pacing: str, faults: FaultSettings) -> dict[str, UnitDriver]:
-    return simulated_units(cfg.units, rendered, cfg.sequence.prf_hz, pacing, faults)
+def _sim_backend(cfg, rendered, pacing: str, faults: FaultSettings, memory_bytes: float) -> dict[str, UnitDriver]:
+    return simulated_units(cfg.units, rendered, cfg.sequence.prf_hz, pacing, faults, memory_bytes=memory_bytes)
 
 
-# Each backend: (cfg, rendered, pacing, faults) -> {unit name: UnitDriver}, both units
+def _usb_virtual_backend(cfg, rendered, pacing: str, faults: FaultSettings, memory_bytes: float) -> dict[str, UnitDriver]:
+    bus = VirtualBus()
+    for name, hardware in simulated_hardware(cfg.units, rendered, cfg.sequence.prf_hz, pacing, faults, memory_bytes=memory_bytes).items():
+        bus.plug(hardware, serial=f"UO256-{name}")
+    return {u.name: UsbUnit(u.name, f"UO256-{u.name}", backend=bus, reconnect_timeout_s=RECONNECT_TIMEOUT_S) for u in cfg.units}
+
+
+# Each backend: (cfg, rendered, pacing, faults, memory_bytes) -> {unit name: UnitDriver}, both units
 # joined by their sync link, not yet configured.
 BACKENDS: dict[str, Callable[..., dict[str, UnitDriver]]] = {
     "sim": _sim_backend,
+    "usb-virtual": _usb_virtual_backend,
 }
 
 
@@ -45,11 +57,12 @@ def backend(request) -> str:
 
 @pytest.fixture
 def make_units(backend):
-    """``make_units(cfg, rendered, pacing="fast", faults=FaultSettings())``; closes them after."""
+    """``make_units(cfg, rendered, pacing="fast", faults=FaultSettings(), memory_bytes=80e9)``;
+    closes them after."""
     opened: list[UnitDriver] = []
 
-    def make(cfg, rendered, pacing: str = "fast", faults: FaultSettings = FaultSettings()) -> dict[str, UnitDriver]:
-        units = BACKENDS[backend](cfg, rendered, pacing, faults)
+    def make(cfg, rendered, pacing: str = "fast", faults: FaultSettings = FaultSettings(), memory_bytes: float = LinkSettings.memory_bytes) -> dict[str, UnitDriver]:
+        units = BACKENDS[backend](cfg, rendered, pacing, faults, memory_bytes)
         opened.extend(units.values())
         return units
 
@@ -73,15 +86,15 @@ def master_slave(cfg) -> tuple[str, str]:
     return master, next(u.name for u in cfg.units if u.name != master)
 
 
-def configure_all(units, cfg) -> None:
+def configure_all(units, cfg, mode: str = "stream") -> None:
     for u in cfg.units:
-        units[u.name].configure(u, cfg.sequence, cfg.probe, cfg.volumes)
+        units[u.name].configure(u, cfg.sequence, cfg.probe, cfg.volumes, mode)
 
 
-def start_session(make_units, cfg, rendered, pacing: str = "fast", faults: FaultSettings = FaultSettings()):
+def start_session(make_units, cfg, rendered, pacing: str = "fast", faults: FaultSettings = FaultSettings(), mode: str = "stream"):
     """Both units configured, armed and started in the documented order: slave first."""
     units = make_units(cfg, rendered, pacing, faults)
-    configure_all(units, cfg)
+    configure_all(units, cfg, mode)
     master, slave = master_slave(cfg)
     for name in (slave, master):
         units[name].arm()
@@ -94,6 +107,21 @@ def read_until_none(unit: UnitDriver, timeout_s: float = READ_TIMEOUT_S) -> list
     blocks = []
     while (block := unit.read_block(timeout_s)) is not None:
         blocks.append(block)
+    return blocks
+
+
+def read_whole_run(unit: UnitDriver, volumes: int, timeout_s: float = 10.0) -> list:
+    """Every block of the run, over reads that may come back empty (a stall, the link
+    down), until the unit has acquired all volumes and holds none back."""
+    blocks, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        block = unit.read_block(0.05)
+        if block is not None:
+            blocks.append(block)
+            continue
+        status = unit.status()
+        if status.volumes_acquired >= volumes and status.backlog == 0:
+            break
     return blocks
 
 
@@ -412,13 +440,87 @@ def test_a_block_late_past_the_end_arrives_last(make_units, cfg, rendered):
     assert [b.volume for b in blocks[slave]] == [0, 1, 2, 3, 5, 4]
 
 
-def test_a_stall_returns_none_once_then_nothing_is_lost(make_units, cfg, rendered):
+def test_a_stall_loses_nothing(make_units, cfg, rendered):
+    # In process a stall is one read without a block; over USB the driver clears the
+    # halt and retries within the same read.
     _, slave = master_slave(cfg)
     unit = start_session(make_units, cfg, rendered, faults=FaultSettings(stall=((slave, 2),)))[slave]
-    before = read_until_none(unit)
-    after = read_until_none(unit)
-    assert [b.volume for b in before] == [0, 1]
-    assert [b.volume for b in after] == [2, 3, 4, 5]
+    assert [b.volume for b in read_whole_run(unit, cfg.volumes)] == list(range(cfg.volumes))
+
+
+def test_a_replugged_link_loses_nothing_and_the_unit_kept_acquiring(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = start_session(make_units, cfg, rendered, pacing="realtime", faults=FaultSettings(replug=((slave, 2, 0.3),)))
+    t0 = time.monotonic()
+    blocks = {name: read_whole_run(unit, cfg.volumes) for name, unit in units.items()}
+    assert time.monotonic() - t0 >= 0.3
+    for name in (master, slave):
+        assert [b.volume for b in blocks[name]] == list(range(cfg.volumes))
+        for b in blocks[name]:
+            assert np.array_equal(b.data, rendered.rf[name][b.volume])
+
+
+def test_a_unit_off_the_bus_for_good_is_lost_within_a_bounded_time(make_units, cfg, rendered):
+    _, slave = master_slave(cfg)
+    unit = start_session(make_units, cfg, rendered, faults=FaultSettings(disconnect=((slave, 1),)))[slave]
+    assert unit.read_block(READ_TIMEOUT_S).volume == 0
+    t0 = time.monotonic()
+    with pytest.raises(DeviceLost, match=f"unit {slave}"):
+        unit.read_block(READ_TIMEOUT_S)
+    assert time.monotonic() - t0 < RECONNECT_TIMEOUT_S + 1.0
+
+
+def test_an_overheating_unit_stops_reports_the_fault_and_ends_its_partners_run(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = start_session(make_units, cfg, rendered, faults=FaultSettings(overheat=((master, 3),)))
+    got = [units[master].read_block(READ_TIMEOUT_S).volume for _ in range(3)]
+    assert got == [0, 1, 2]
+    with pytest.raises(UnitFault, match=f"unit {master}.*over-temperature"):
+        units[master].read_block(READ_TIMEOUT_S)
+    status = units[master].status()
+    assert status.state is UnitState.FAULT and "over_temperature" in status.faults
+    assert status.temperature_c > MAX_TEMPERATURE_C
+    with pytest.raises(UnitFault, match=f"unit {master}"):
+        units[master].read_block(READ_TIMEOUT_S)
+    # no triggers after the trip: the slave's run ends with those fired before it
+    slave_volumes = [b.volume for b in read_until_none(units[slave])]
+    assert slave_volumes == list(range(len(slave_volumes)))
+    units[master].close()
+    assert units[master].status().state is UnitState.DISCONNECTED
+
+
+def test_configure_refuses_a_prf_above_the_probe_limit(make_units, cfg, rendered):
+    units = make_units(cfg, rendered)
+    probe = dataclasses.replace(cfg.probe, max_prf_hz=cfg.sequence.prf_hz / 2)
+    for u in cfg.units:
+        with pytest.raises(UnitStateError, match=f"unit {u.name}.*max_prf_hz"):
+            units[u.name].configure(u, cfg.sequence, probe, cfg.volumes)
+        with pytest.raises(UnitStateError, match=f"unit {u.name}"):
+            units[u.name].arm()  # nothing unchecked can be armed
+        assert units[u.name].status().state is UnitState.IDLE
+
+
+def test_burst_mode_delivers_once_the_whole_session_is_in_memory(make_units, cfg, rendered):
+    units = start_session(make_units, cfg, rendered, pacing="realtime", mode="burst")
+    master, _ = master_slave(cfg)
+    first = units[master].read_block(READ_TIMEOUT_S)
+    status = units[master].status()
+    assert status.volumes_acquired == cfg.volumes  # the last trigger had fired
+    blocks = read_session(units)
+    blocks[master].insert(0, first)
+    for name, got in blocks.items():
+        assert [b.volume for b in got] == list(range(cfg.volumes))
+        last_trigger = max(b.trigger_ns[-1] for b in got)
+        assert time.time_ns() >= last_trigger
+
+
+def test_burst_larger_than_the_units_memory_is_refused(make_units, cfg, rendered):
+    session_bytes = cfg.volumes * cfg.sequence.n_tx * 256 * cfg.sequence.n_samples * 2
+    units = make_units(cfg, rendered, memory_bytes=session_bytes - 1)
+    for u in cfg.units:
+        with pytest.raises(UnitStateError, match=f"unit {u.name}: burst .* does not fit"):
+            units[u.name].configure(u, cfg.sequence, cfg.probe, cfg.volumes, "burst")
+        units[u.name].configure(u, cfg.sequence, cfg.probe, cfg.volumes, "stream")
 
 
 def test_a_disconnect_raises_device_lost_and_leaves_the_unit_disconnected(make_units, cfg, rendered):

@@ -69,7 +69,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
 
         raise UsageError(f"--volumes {volumes}: the session {config_path} has only {cfg.volumes}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    if any(u.backend == "sim" for u in cfg.units):
+    if any(u.simulated for u in cfg.units):
         from acquisition.simulation import render
 
         with Progress("rendering physics", cfg.volumes) as bar:
@@ -214,7 +214,7 @@ def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: Session
     deadline = time.monotonic() + DRAIN_TIMEOUT_S
     while time.monotonic() < deadline:
         c = watch.status.get("processing", {}).get("counters", {})
-        if c.get("assembled", 0) + c.get("incomplete", 0) + c.get("trigger_mismatch", 0) >= volumes:
+        if sum(c.get(k, 0) for k in ("assembled", "incomplete", "trigger_mismatch", "missed_trigger")) >= volumes:
             break
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)

@@ -15,7 +15,7 @@ import time
 import traceback
 from pathlib import Path
 
-from acquisition.config import ConfigError, builtin_config_path, derived_figures, load_config
+from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, load_config
 from acquisition.network import NetworkError
 from recordings.mcap_io import RecordingError
 from drivers.interface import UnitError
@@ -49,8 +49,12 @@ def cmd_validate(args) -> int:
     print(f"  bytes per volume per unit {_si(fig['bytes_per_volume_per_unit'], 'B')} ({seq.n_tx} x 256 x {fig['n_samples']} int16)")
     print(f"  data rate                 {_si(fig['rate_per_unit_bytes_s'], 'B/s')} per unit, {_si(fig['rate_total_bytes_s'], 'B/s')} in total")
     print(f"  memory for the session    {_si(fig['session_bytes'], 'B')} of channel data")
+    link, mode = cfg.link, acquisition_mode(cfg)
+    per_unit = fig["session_bytes"] / len(cfg.units)
+    print(f"  link mode                 {mode} ({'requested' if link.mode == mode else 'auto'}): stream needs {_si(fig['rate_per_unit_bytes_s'], 'B/s')} per unit of the link's {_si(link.bandwidth_bytes_s, 'B/s')}; burst needs {_si(per_unit, 'B')} per unit of its {_si(link.memory_bytes, 'B')} memory")
     for u in cfg.units:
-        print(f"  unit {u.name}                    {u.role}, backend {u.backend}, {len(u.elements)} channels")
+        where = f", serial {u.serial}" + (" (virtual device)" if u.virtual_device else "") if u.backend == "usb" else ""
+        print(f"  unit {u.name}                    {u.role}, backend {u.backend}{where}, {len(u.elements)} channels")
     return 0
 
 

@@ -540,9 +540,6 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
     if set(units[0].elements) | set(units[1].elements) != set(probe_s.elements):
         fail("units.B.elements", "units.A.elements and units.B.elements together must be exactly probe.elements")
 
-    problem = safety.sequence_problem(seq, probe_s)
-    if problem:
-        fail(*problem)
     if not seq.angles_rad:
         fail("sequence.angles_deg", "needs at least one transmit")
     sine_limit = acoustics.grating_lobe_free_sine(probe_s.pitch_m, seq.center_frequency_hz, seq.sound_speed_m_s)
@@ -580,6 +577,9 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
             "sequence.prf_hz",
             f"{seq.prf_hz:g} Hz is too high for receive.depth_m up to {cfg.receive.depth_m[1] * 1e3:g} mm: one event (round trip + firing delays) takes {event * 1e6:.1f} us, 1/PRF is {1e6 / seq.prf_hz:.1f} us (max {1.0 / event:.0f} Hz)",
         )
+    problem = safety.sequence_problem(seq, probe_s)
+    if problem:
+        fail(*problem)
     try:
         acquisition_mode(cfg)
     except ValueError as exc:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 
 from acquisition import messages
-from acquisition.config import SessionConfig
+from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.network import open_session
 from acquisition.node import Node
 from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
@@ -39,16 +39,29 @@ def default_sync_path(cfg: SessionConfig) -> Path:
 
 
 def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path | None) -> tuple[UnitDriver, object | None]:
-    """The unit's driver for its backend, and (for a simulated session) the rendered session."""
+    """The unit's driver for its backend, and (for a simulated unit) the rendered session.
+
+    A ``usb`` unit with ``virtual_device`` is the real USB driver talking to a virtual
+    device that this process plugs into its own virtual bus; the simulated units share
+    their trigger line through ``sync_path`` across the driver processes."""
     unit = cfg.unit(unit_name)
-    if unit.backend != "sim":
-        raise UnitError(f"unit {unit_name}: backend {unit.backend!r} is not available in this build (the USB backend is the hardware issue's)")
+    if unit.backend == "usb" and not unit.virtual_device:
+        from drivers.usb_backend import UsbUnit
+
+        return UsbUnit(unit.name, unit.serial), None
     from acquisition.simulation import render
-    from drivers.sim_backend import simulated_units
+    from drivers.sim_backend import SimulatedUnit, simulated_hardware
 
     rendered = render(cfg)
-    driver = simulated_units((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path or default_sync_path(cfg))[unit_name]
-    return driver, rendered
+    hardware = simulated_hardware((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path or default_sync_path(cfg), cfg.link.memory_bytes)[unit_name]
+    if unit.backend == "sim":
+        return SimulatedUnit(hardware), rendered
+    from drivers.usb_backend import UsbUnit
+    from drivers.virtual_usb import VirtualBus
+
+    bus = VirtualBus()
+    bus.plug(hardware, unit.serial)
+    return UsbUnit(unit.name, unit.serial, backend=bus), rendered
 
 
 def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None) -> int:
@@ -70,7 +83,7 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 config_bytes = messages.config_frame(node.header("config", topics.config(cfg.name)), session_cfg)
                 queryable = z.declare_queryable(topics.config(cfg.name), lambda q: q.reply(q.key_expr, config_bytes))
                 node.put(topics.config(cfg.name), config_bytes)
-            driver.configure(unit_settings, cfg.sequence, cfg.probe, volumes)
+            driver.configure(unit_settings, cfg.sequence, cfg.probe, volumes, acquisition_mode(session_cfg))
             if unit_settings.is_master:
                 _start_master(driver, node, stop)
             else:
@@ -115,6 +128,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
     truth_key = topics.truth(cfg.name)
     t_start = time.monotonic()
     blocks = 0
+    gaps = _GapTracker(driver.name, node)
     while not stop.is_set():
         try:
             block = driver.read_block(READ_TIMEOUT_S)
@@ -134,15 +148,48 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
                 pose, rows = rendered.truth(block.volume)
                 node.put(truth_key, messages.truth_frame(node.header("truth", truth_key), block.volume, pose, rows))
             blocks += 1
+            gaps.saw(block.volume)
             node.counters["blocks"] = blocks
             node.counters["bytes"] += block.data.nbytes
         status = driver.status()
         node.counters["backlog"] = status.backlog
+        node.counters.update({f"link_{k}": v for k, v in getattr(driver, "link_counters", {}).items()})
         elapsed = max(time.monotonic() - t_start, 1e-9)
         node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters["bytes"] / elapsed}
         node.publish_status()
+    gaps.end(volumes if not stop.is_set() else gaps.expected)
     driver.stop()
     if stop.is_set():
         node.state = "interrupted"
         node.publish_status(force=True)
     return 0
+
+
+class _GapTracker:
+    """A unit's blocks come in volume order; a gap is a missing block (counted, with an
+    event) until it arrives late (counted again, with an event) or the run ends."""
+
+    def __init__(self, unit: str, node: Node):
+        self.unit, self.node = unit, node
+        self.expected = 0
+        self.missing: set[int] = set()
+
+    def saw(self, volume: int) -> None:
+        c = self.node.counters
+        if volume in self.missing:
+            self.missing.discard(volume)
+            c["late_blocks"] += 1
+            self.node.event("warning", "block_late", f"unit {self.unit}: block of volume {volume} arrived late")
+        elif volume > self.expected:
+            self.missing.update(range(self.expected, volume))
+            self.node.event("warning", "block_missing", f"unit {self.unit}: no block for volume(s) {self.expected}..{volume - 1} (yet)")
+        self.expected = max(self.expected, volume + 1)
+        c["missing_blocks"] = len(self.missing)
+
+    def end(self, volumes: int) -> None:
+        """The run is over: blocks never seen up to ``volumes`` are lost."""
+        if volumes > self.expected:
+            self.missing.update(range(self.expected, volumes))
+        self.node.counters["missing_blocks"] = len(self.missing)
+        if self.missing:
+            self.node.event("warning", "blocks_lost", f"unit {self.unit}: {len(self.missing)} block(s) never arrived: volumes {sorted(self.missing)[:16]}")

@@ -3,7 +3,7 @@ through the processing pipeline, as fast as possible.
 
 The input's frames are copied verbatim (same keys, times and bytes) except earlier
 processing results (``volume``, ``motion``, ``loc``), which are replaced; each volume whose
-two halves pair up (:class:`drivers.sync.VolumeAssembler`) gains a ``volume/bmode`` frame
+two halves pair up (:class:`drivers.sync.Synchronizer`) gains a ``volume/bmode`` frame
 (and ``volume/iq`` with ``--iq``) and a ``motion`` frame, and every volume of a filtered
 ensemble its ``loc`` frame: the same :class:`acquisition.pipeline.Pipeline` as the live
 node, without skipping. The ``/viz`` topics are derived anew, as the recorder does.
@@ -21,7 +21,7 @@ from acquisition.messages import Sequencer, common_header
 from acquisition.pipeline import Pipeline
 from acquisition.progress import Progress
 from acquisition.recorder_node import software_version
-from drivers.sync import VolumeAssembler
+from drivers.sync import Synchronizer
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages
@@ -37,7 +37,7 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
     cfg = recorded_config(src)
     s = cfg.name
     pipeline = Pipeline(cfg, backend)
-    assembler = VolumeAssembler(tuple(u.name for u in cfg.units), OFFLINE_MAX_PENDING)
+    sync = Synchronizer(cfg.units, OFFLINE_MAX_PENDING)
     rf_keys = {topics.rf(s, u.name) for u in cfg.units}
     results = {topics.volume(s, "bmode"), topics.volume(s, "iq"), topics.motion(s), topics.loc(s)}
     sequencer = Sequencer()
@@ -63,7 +63,8 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
             _write(out, m.topic, m.data, f, m.log_time_ns, m.publish_time_ns)
             if m.topic not in rf_keys:
                 continue
-            done, problems = assembler.add(f.header["unit"], int(f.header["volume"]), f.header["trigger_ns"], f.payload)
+            h = f.header
+            done, problems = sync.add(h["unit"], int(h["volume"]), h["trigger_ns"], h["unit_clock_ns"], f.payload)
             for p in problems:
                 counts[p.code] = counts.get(p.code, 0) + 1
             for volume, halves in done:
@@ -77,7 +78,7 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
                 bar.update(counts["volumes"])
                 if pipeline.ready():
                     publish_locs(pipeline.localize()[0])
-        for p in assembler.flush():
+        for p in sync.flush():
             counts[p.code] = counts.get(p.code, 0) + 1
         publish_locs(pipeline.localize()[0])
     return counts

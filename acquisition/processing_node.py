@@ -1,7 +1,7 @@
 """``ulaop process``: the live processing node.
 
 It subscribes to both units' ``rf``, pairs the halves of each volume (same volume index,
-equal ``trigger_ns``: :class:`drivers.sync.VolumeAssembler`), and runs the session's
+equal ``trigger_ns``, unit clocks watched: :class:`drivers.sync.Synchronizer`), and runs the session's
 :class:`acquisition.pipeline.Pipeline` on a worker thread, publishing ``volume/bmode``
 (and ``volume/iq``), ``motion``, ``loc`` and its ``status``.
 
@@ -28,7 +28,7 @@ from acquisition import messages
 from acquisition.config import SessionConfig
 from acquisition.node import Node, query_config
 from acquisition.pipeline import Pipeline
-from drivers.sync import VolumeAssembler
+from drivers.sync import Synchronizer
 from recordings import frame, topics
 
 QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each for the paper)
@@ -54,7 +54,7 @@ class ProcessingNode:
         self.with_iq = with_iq
         self.node = Node(z, cfg.name, node_name)
         self.pipeline = Pipeline(cfg)
-        self.assembler = VolumeAssembler(tuple(u.name for u in cfg.units))
+        self.sync = Synchronizer(cfg.units)
         self.counts: Counter[str] = Counter()
         self._queue: deque = deque()
         self._cv = threading.Condition()
@@ -74,13 +74,14 @@ class ProcessingNode:
         key = str(sample.key_expr)
         try:
             f = frame.decode(sample.payload.to_bytes())
-            unit, volume, trigger = f.header["unit"], int(f.header["volume"]), f.header["trigger_ns"]
+            h = f.header
+            unit, volume, trigger, clock = h["unit"], int(h["volume"]), h["trigger_ns"], h["unit_clock_ns"]
         except (frame.FrameError, KeyError, TypeError, ValueError) as exc:
             self._problem("bad_frame", f"{key}: {exc}")
             return
         with self._cv:
             self.counts["blocks"] += 1
-            done, problems = self.assembler.add(unit, volume, trigger, f.payload)
+            done, problems = self.sync.add(unit, volume, trigger, clock, f.payload)
             for v, halves in done:
                 self.counts["assembled"] += 1
                 if len(self._queue) >= QUEUE_VOLUMES:
@@ -155,7 +156,7 @@ class ProcessingNode:
         ``stop`` is set, or a timeout), close."""
         for sub in self._subs:
             sub.undeclare()
-        for p in self.assembler.flush():
+        for p in self.sync.flush():
             self._problem(p.code, p.message)
         with self._cv:
             self._stopping = True

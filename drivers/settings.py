@@ -24,7 +24,7 @@ class ProbeSettings:
     max_voltage_v: float
     element_width_m: float
     tx_sensitivity_pa_per_v: float  # peak pressure in the field per volt of drive
-    max_prf_hz: float = 10000.0  # the probe's firing-rate limit (element heating)
+    max_prf_hz: float = 50000.0  # the probe's firing-rate limit (element heating); set from its datasheet
 
     def element_positions(self, elements=None) -> np.ndarray:
         """[n, 3] float64 positions (m) of ``elements`` (default: all of the array's)."""
@@ -90,6 +90,11 @@ class UnitSettings:
     @property
     def is_master(self) -> bool:
         return self.role == "master"
+
+    @property
+    def simulated(self) -> bool:
+        """Its channel data come from the simulator (backend "sim", or a virtual USB device)."""
+        return self.backend == "sim" or self.virtual_device
 
     def clock_ns(self, master_ns: int, epoch_ns: int) -> int:
         """This unit's clock reading when the master's reads ``master_ns``."""

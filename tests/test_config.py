@@ -536,3 +536,59 @@ def test_processing_box_defaults_to_the_imaged_box_and_the_paper_box_holds_the_v
     # the vessels' extent (drivers/scenes.py) plus the simulated probe motion's 0.4 mm
     vessels_lo, vessels_hi = np.array([-3.0, -0.8, 11.5]) * 1e-3, np.array([3.0, 1.4, 16.0]) * 1e-3
     assert np.all(lo <= vessels_lo - 4e-4) and np.all(hi >= vessels_hi + 4e-4)
+
+
+# --------------------------------------------------------------------------- link budget, USB, safety
+def bytes_per_unit_volume(text: str) -> float:
+    seq = parse_config(text).sequence
+    return seq.n_tx * 256 * seq.n_samples * 2.0
+
+
+def test_validate_names_the_mode_with_both_budgets(validate):
+    paper = shipped("paper")
+    rate = bytes_per_unit_volume(paper) * 3000.0 / 9  # computed here: n_tx x 256 x samples x 2 B x volume rate
+    result = validate(paper)
+    assert_accepted(result)
+    line = next(l for l in result.out.splitlines() if "link mode" in l)
+    assert rate > 4.0e8 and "burst (auto)" in line  # 1.18 GB/s per unit cannot stream over USB 3.0
+    assert f"{rate / 1e9:.3g} GB/s" in line and "80 GB" in line
+
+
+def test_a_stream_the_link_cannot_carry_is_rejected_with_the_numbers(validate):
+    line = assert_rejected(validate(shipped("paper") + '\n[link]\nmode = "stream"\n'), "link.mode")
+    assert "1.18 GB/s" in line and "0.4 GB/s" in line
+
+
+def test_a_session_fitting_neither_mode_is_rejected(validate):
+    text = edited(shipped("paper"), "volumes = 333", "volumes = 100000")
+    per_unit = bytes_per_unit_volume(shipped("paper")) * 100000
+    line = assert_rejected(validate(text), "link.mode", "neither")
+    assert f"{per_unit / 1e9:.3g} GB per unit" in line
+
+
+def test_a_small_session_streams(validate):
+    text = shipped("quick") + "\n[link]\nbandwidth_bytes_s = 1.0e9\n"
+    result = validate(text)
+    assert_accepted(result)
+    assert "stream (auto)" in result.out
+
+
+def test_a_prf_above_the_probe_limit_is_rejected(validate):
+    assert_rejected(validate(edited(shipped("quick"), "[sequence]", "[probe]\nmax_prf_hz = 2000.0\n\n[sequence]")), "sequence.prf_hz", "max_prf_hz")
+
+
+def test_a_virtual_device_needs_the_usb_backend_and_a_serial(validate):
+    sim = edited(shipped("quick"), 'role = "master"', 'role = "master"\nvirtual_device = true')
+    assert_rejected(validate(sim), "units.A.virtual_device", "usb")
+    no_serial = edited(shipped("quick"), 'role = "master"', 'role = "master"\nbackend = "usb"\nvirtual_device = true')
+    assert_rejected(validate(no_serial), "units.A.serial")
+    ok = edited(shipped("quick"), 'role = "master"', 'role = "master"\nbackend = "usb"\nserial = "UO256-0001"\nvirtual_device = true')
+    result = validate(ok)
+    assert_accepted(result)
+    assert "serial UO256-0001 (virtual device)" in result.out
+
+
+def test_replug_and_overheat_faults_parse_and_bad_ones_are_named(validate):
+    cfg = parse_config(shipped("quick") + '\n[faults]\nreplug = [["B", 3, 0.5]]\noverheat = [["A", 4]]\n')
+    assert cfg.faults.replug == (("B", 3, 0.5),) and cfg.faults.overheat == (("A", 4),)
+    assert_rejected(validate(shipped("quick") + '\n[faults]\nreplug = [["B", 3]]\n'), "faults.replug")

@@ -1,9 +1,11 @@
 """The volume assembler: halves of one event only, every irregularity reported."""
 
+import re
+
 import numpy as np
 import pytest
 
-from drivers.sync import VolumeAssembler
+from drivers.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, VolumeAssembler
 
 
 def block(volume, offset_ns=0):
@@ -25,8 +27,18 @@ def test_never_joins_halves_of_different_triggers():
     asm = VolumeAssembler(("A", "B"))
     asm.add("A", 3, *block(3))
     done, problems = asm.add("B", 3, *block(3, offset_ns=333_333))  # the slave's trigger was the next one
-    assert done == [] and [p.code for p in problems] == ["trigger_mismatch"]
-    assert "volume 3" in problems[0].message
+    assert done == [] and [(p.code, p.units) for p in problems] == [("missed_trigger", ("B",))]
+    assert "volume 3" in problems[0].message and "unit B missed a trigger" in problems[0].message
+
+
+def test_halves_of_unrelated_triggers_are_a_mismatch_naming_both_units():
+    asm = VolumeAssembler(("A", "B"))
+    a, payload = block(3)
+    b = list(a)
+    b[2], b[5] = a[2] + 1000, a[5] - 1000  # neither unit is consistently late
+    asm.add("A", 3, a, payload)
+    done, problems = asm.add("B", 3, b, payload)
+    assert done == [] and [(p.code, p.units) for p in problems] == [("trigger_mismatch", ("A", "B"))]
 
 
 def test_a_missing_half_is_dropped_after_a_bounded_wait_and_a_late_one_is_refused():
@@ -49,3 +61,44 @@ def test_duplicates_and_the_end_of_stream():
     assert [(p.code, p.volume) for p in asm.flush()] == [("incomplete", 7)]
     with pytest.raises(ValueError, match="unit: 'C'"):
         asm.add("C", 8, *block(8))
+
+
+def clock_blocks(offset_ns: float, drift_ppm: float, volumes: int = 20, pri_ns: int = 333_333, n_tx: int = 9, epoch: int = 1_700_000_000_000_000_000):
+    """Trigger times and a unit clock with a known offset and drift (whole ns, as a unit's)."""
+    for v in range(volumes):
+        trig = [epoch + (v * n_tx + i) * pri_ns for i in range(n_tx)]
+        yield trig, [t + round(offset_ns + drift_ppm * 1e-6 * (t - epoch)) for t in trig]
+
+
+def test_clock_monitor_recovers_a_known_offset_and_drift():
+    mon = ClockMonitor({"B": (0.0, 0.0)}, drift_tolerance_ppm=1e9, offset_tolerance_ns=1e12)
+    for trig, clock in clock_blocks(1500.0, 80.0):
+        mon.add("B", trig, clock)
+    offset, drift = mon.fit("B")
+    assert offset == pytest.approx(1500.0, abs=1.0)
+    assert drift == pytest.approx(80.0, abs=0.01)
+
+
+def test_a_calibrated_drift_is_no_problem_and_an_extra_one_is_reported_once():
+    calibrated = ClockMonitor({"B": (1500.0, 20.0)})
+    assert [p for trig, clock in clock_blocks(1500.0, 20.0) for p in calibrated.add("B", trig, clock)] == []
+    extra = 20.0 + 1.6 * DRIFT_TOLERANCE_PPM
+    faulty = ClockMonitor({"B": (1500.0, 20.0)})
+    problems = [p for trig, clock in clock_blocks(1500.0, extra) for p in faulty.add("B", trig, clock)]
+    assert [(p.code, p.units) for p in problems] == [("clock_drift", ("B",))]
+    reported = float(re.search(r"drifts ([-+\d.]+) ppm", problems[0].message).group(1))
+    assert reported == pytest.approx(80.0, abs=2.0)  # fitted over the first ~1 ms: 1 ns ticks
+
+
+def test_a_clock_offset_beyond_tolerance_is_reported():
+    mon = ClockMonitor({"B": (1500.0, 0.0)})
+    problems = [p for trig, clock in clock_blocks(1500.0 + 5000.0, 0.0) for p in mon.add("B", trig, clock)]
+    assert [(p.code, p.units) for p in problems] == [("clock_offset", ("B",))]
+
+
+def test_no_verdict_before_the_triggers_span_a_millisecond():
+    mon = ClockMonitor({"B": (0.0, 0.0)})
+    trig, clock = next(clock_blocks(0.0, 500.0))
+    assert mon.add("B", trig[:3], clock[:3]) == []  # 0.67 ms of triggers
+    assert mon.fit("B") is None
+    assert [p.code for p in mon.add("B", trig[3:], clock[3:])] == ["clock_drift"]

@@ -106,7 +106,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             _stop_drivers(procs)
             return 1
         finally:
-            _finish_processing(node, procs.get("processing"), watch, volumes if complete else 0)
+            _finish_processing(node, procs.get("processing"), watch, complete)
             _finish_recorder(procs.get("recorder"), watch)
             for p in procs.values():
                 if p.poll() is None:
@@ -204,17 +204,19 @@ def _stop_drivers(procs: dict) -> None:
                 p.kill()
 
 
-def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionWatch, volumes: int) -> None:
-    """Let the processing node take in the last volumes, then stop it: it finishes what it
-    queued and its last ensemble, and leaves once the recorder has its results."""
+def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionWatch, complete: bool) -> None:
+    """Let the processing node take in every block the drivers sent, then stop it: it
+    finishes what it queued (a volume still missing a half is then incomplete) and its
+    last ensemble, and leaves once the recorder has its results."""
     if proc is None or proc.poll() is not None:
         if proc is not None and proc.returncode != 0:
             node.event("warning", "processing_lost", f"the processing node exited with code {proc.returncode}; raw data are recorded, reprocess with ulaop process --from")
         return
+    sent = _blocks_sent(watch) if complete else 0
     deadline = time.monotonic() + DRAIN_TIMEOUT_S
     while time.monotonic() < deadline:
         c = watch.status.get("processing", {}).get("counters", {})
-        if sum(c.get(k, 0) for k in ("assembled", "incomplete", "trigger_mismatch", "missed_trigger")) >= volumes:
+        if c.get("blocks", 0) + c.get("bad_frame", 0) >= sent:
             break
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
@@ -231,7 +233,7 @@ def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch) -> None
     """Let the recorder take in what the drivers sent, then close its file."""
     if proc is None or proc.poll() is not None:
         return
-    sent = sum(watch.status.get(n, {}).get("counters", {}).get("blocks", 0) for n in list(watch.status) if n.startswith("driver"))
+    sent = _blocks_sent(watch)
     deadline = time.monotonic() + DRAIN_TIMEOUT_S
     last, steady_since = -1, time.monotonic()
     while time.monotonic() < deadline:
@@ -248,6 +250,11 @@ def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch) -> None
         proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+def _blocks_sent(watch: SessionWatch) -> int:
+    """The rf blocks the drivers published, by their last status."""
+    return sum(watch.status.get(n, {}).get("counters", {}).get("blocks", 0) for n in list(watch.status) if n.startswith("driver"))
 
 
 def _fail(node: Node, procs: dict, code: str, message: str) -> int:

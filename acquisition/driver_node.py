@@ -138,7 +138,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             continue
         if block is None:
             status = driver.status()
-            if status.volumes_acquired >= volumes and status.backlog == 0:
+            if status.run_complete:
                 break
         else:
             t_put = time.perf_counter()
@@ -153,7 +153,8 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             node.counters["bytes"] += block.data.nbytes
         status = driver.status()
         node.counters["backlog"] = status.backlog
-        node.counters.update({f"link_{k}": v for k, v in getattr(driver, "link_counters", {}).items()})
+        for k, v in getattr(driver, "link_counters", {}).items():
+            node.counters[f"link_{k}"] = v  # assigned: Counter.update would add
         elapsed = max(time.monotonic() - t_start, 1e-9)
         node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters["bytes"] / elapsed}
         node.publish_status()

@@ -56,6 +56,7 @@ class ProcessingNode:
         self.pipeline = Pipeline(cfg)
         self.sync = Synchronizer(cfg.units)
         self.counts: Counter[str] = Counter()
+        self._problem_volumes: dict[str, list[int]] = {}
         self._queue: deque = deque()
         self._cv = threading.Condition()
         self._stopping = False
@@ -90,16 +91,26 @@ class ProcessingNode:
                 self._queue.append((v, halves))
             self._cv.notify()
         for p in problems:
-            self._problem(p.code, p.message)
+            self._problem(p.code, p.message, p.volume)
 
-    def _problem(self, code: str, message: str) -> None:
+    def _problem(self, code: str, message: str, volume: int = -1) -> None:
         """Count it; raise an event for the 1st, 10th, 100th, ... of each kind (a unit
-        that lags could otherwise flood the session with one event per volume)."""
+        that lags could otherwise flood the session with one event per volume); the
+        volumes of each kind are listed in one summary event at the end."""
         with self._cv:
             self.counts[code] += 1
             n = self.counts[code]
+            if volume >= 0:
+                self._problem_volumes.setdefault(code, []).append(volume)
         if n in (1, 10, 100) or (n >= 1000 and n % 1000 == 0):
             self.node.event("warning", code, message if n == 1 else f"{message} ({n} so far)")
+
+    def _summarise_problems(self) -> None:
+        with self._cv:
+            lost = {code: sorted(v) for code, v in self._problem_volumes.items()}
+        if lost:
+            detail = "; ".join(f"{code} {len(v)}: volumes {v[:20]}{' ...' if len(v) > 20 else ''}" for code, v in sorted(lost.items()))
+            self.node.event("warning", "sync_summary", f"volumes not assembled or not clean: {detail}")
 
     # ---------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -114,7 +125,7 @@ class ProcessingNode:
             try:
                 self._process(volume, halves)
             except Exception as exc:  # a failing volume is reported; the node carries on
-                self._problem("processing_error", f"volume {volume}: {type(exc).__name__}: {exc}")
+                self._problem("processing_error", f"volume {volume}: {type(exc).__name__}: {exc}", volume)
             self._status()
         self._publish_locs(*self.pipeline.localize())
 
@@ -157,7 +168,8 @@ class ProcessingNode:
         for sub in self._subs:
             sub.undeclare()
         for p in self.sync.flush():
-            self._problem(p.code, p.message)
+            self._problem(p.code, p.message, p.volume)
+        self._summarise_problems()
         with self._cv:
             self._stopping = True
             self._cv.notify()

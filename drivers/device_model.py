@@ -169,7 +169,7 @@ class SimulatedHardware:
         deadline = time.monotonic() + timeout_s
         if not self.link_up():
             raise LinkDown(f"unit {self.name}: link down", self._link_down_until)
-        if self.mode == "burst" and not self.trigger.wait_fired(self._events(self.volumes - 1)[-1] + 1, timeout_s):
+        if self.mode == "burst" and not self.trigger.wait_finished(timeout_s):
             return None  # a burst is downloaded once the whole session is in memory
         while not self._ready:
             if self._next_volume >= self.volumes:
@@ -283,4 +283,5 @@ class SimulatedHardware:
             backlog=waiting + len(self._ready) + len(self._late),
             temperature_c=self.temperature_c,
             faults=self.machine.faults,
+            run_complete=self.state in (S.RUNNING, S.STOPPED) and self.exhausted(),
         )

@@ -75,6 +75,7 @@ class UnitStatus:
     backlog: int  # blocks acquired and waiting in the unit's memory
     temperature_c: float
     faults: tuple[str, ...] = ()
+    run_complete: bool = False  # every block this run will produce has been delivered
 
 
 class UnitDriver(abc.ABC):

@@ -110,6 +110,21 @@ class TriggerLine:
                 due = (epoch + (n - 1) * self.pri_ns - time.time_ns()) / 1e9
                 time.sleep(max(0.0, min(remaining, due)))
 
+    def wait_finished(self, timeout_s: float) -> bool:
+        """Wait until the master has fired its last trigger (of the run, or up to a stop)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            limit = self._limit
+            if limit is not None and self.fired() >= limit:
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            if limit is None:
+                time.sleep(min(remaining, 1e-3))
+            else:
+                self.wait_fired(limit, remaining)  # returns early if a stop lowers the limit
+
     def slave_event(self, received: int) -> int:
         """The master event index of the slave's ``received``-th trigger (0-based)."""
         event = received

@@ -217,7 +217,7 @@ class UsbUnit(UnitDriver):
         if self._gone:
             return UnitStatus(self.name, UnitState.DISCONNECTED, 0, 0, 0, float("nan"))
         s = proto.decode_status(self._query(proto.STATUS, proto.STATUS_FORMAT.size))
-        return UnitStatus(self.name, s.state, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c, s.faults)
+        return UnitStatus(self.name, s.state, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c, s.faults, s.run_complete)
 
     def close(self) -> None:
         """Stop the unit if it is acquiring, release the interface; never raises."""

@@ -46,7 +46,7 @@ STATUS = 0x10  # IN: STATUS_FORMAT
 LAST_ERROR = 0x11  # IN: one byte ERROR_KINDS code, then the message (UTF-8)
 MAX_CONTROL_DATA = 0xFFFF
 
-STATUS_FORMAT = struct.Struct("<BBBxIIIf")  # state, fault flags, mode, acquired, delivered, backlog, temperature C
+STATUS_FORMAT = struct.Struct("<BBBBIIIf")  # state, fault flags, mode, run complete, acquired, delivered, backlog, temperature C
 STATES = tuple(UnitState)
 FAULT_FLAGS = ("over_temperature", "transmit_fault")
 ERROR_KINDS = {1: UnitStateError, 2: UnitFault, 3: DeviceLost}
@@ -95,21 +95,22 @@ class StatusReport:
     blocks_delivered: int
     backlog: int
     temperature_c: float
+    run_complete: bool
 
 
 def encode_status(s: StatusReport) -> bytes:
     flags = sum(1 << k for k, f in enumerate(FAULT_FLAGS) if f in s.faults)
-    return STATUS_FORMAT.pack(STATES.index(s.state), flags, MODES.index(s.mode), s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c)
+    return STATUS_FORMAT.pack(STATES.index(s.state), flags, MODES.index(s.mode), s.run_complete, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c)
 
 
 def decode_status(data: bytes) -> StatusReport:
     if len(data) != STATUS_FORMAT.size:
         raise ProtocolError(f"status of {len(data)} bytes, expected {STATUS_FORMAT.size}")
-    state, flags, mode, acquired, delivered, backlog, temperature = STATUS_FORMAT.unpack(bytes(data))
+    state, flags, mode, complete, acquired, delivered, backlog, temperature = STATUS_FORMAT.unpack(bytes(data))
     if state >= len(STATES) or mode >= len(MODES):
         raise ProtocolError(f"status with unknown state {state} or mode {mode}")
     faults = tuple(f for k, f in enumerate(FAULT_FLAGS) if flags >> k & 1)
-    return StatusReport(STATES[state], faults, MODES[mode], acquired, delivered, backlog, temperature)
+    return StatusReport(STATES[state], faults, MODES[mode], acquired, delivered, backlog, temperature, bool(complete))
 
 
 def encode_error(exc: UnitError) -> bytes:

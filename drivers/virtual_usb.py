@@ -89,7 +89,7 @@ class VirtualUnit:
             return bytes([2 + len(body), _STRING]) + body
         if request == proto.STATUS:
             s = self.hardware.status()
-            return proto.encode_status(proto.StatusReport(s.state, s.faults, self.hardware.mode, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c))
+            return proto.encode_status(proto.StatusReport(s.state, s.faults, self.hardware.mode, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c, s.run_complete))
         if request == proto.LAST_ERROR:
             return self.last_error
         raise _error(_PIPE)

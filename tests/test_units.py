@@ -110,9 +110,9 @@ def read_until_none(unit: UnitDriver, timeout_s: float = READ_TIMEOUT_S) -> list
     return blocks
 
 
-def read_whole_run(unit: UnitDriver, volumes: int, timeout_s: float = 10.0) -> list:
+def read_whole_run(unit: UnitDriver, timeout_s: float = 10.0) -> list:
     """Every block of the run, over reads that may come back empty (a stall, the link
-    down), until the unit has acquired all volumes and holds none back."""
+    down), until the unit says its run is complete."""
     blocks, deadline = [], time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         block = unit.read_block(0.05)
@@ -120,7 +120,7 @@ def read_whole_run(unit: UnitDriver, volumes: int, timeout_s: float = 10.0) -> l
             blocks.append(block)
             continue
         status = unit.status()
-        if status.volumes_acquired >= volumes and status.backlog == 0:
+        if status.run_complete:
             break
     return blocks
 
@@ -445,14 +445,14 @@ def test_a_stall_loses_nothing(make_units, cfg, rendered):
     # halt and retries within the same read.
     _, slave = master_slave(cfg)
     unit = start_session(make_units, cfg, rendered, faults=FaultSettings(stall=((slave, 2),)))[slave]
-    assert [b.volume for b in read_whole_run(unit, cfg.volumes)] == list(range(cfg.volumes))
+    assert [b.volume for b in read_whole_run(unit)] == list(range(cfg.volumes))
 
 
 def test_a_replugged_link_loses_nothing_and_the_unit_kept_acquiring(make_units, cfg, rendered):
     master, slave = master_slave(cfg)
     units = start_session(make_units, cfg, rendered, pacing="realtime", faults=FaultSettings(replug=((slave, 2, 0.3),)))
     t0 = time.monotonic()
-    blocks = {name: read_whole_run(unit, cfg.volumes) for name, unit in units.items()}
+    blocks = {name: read_whole_run(unit) for name, unit in units.items()}
     assert time.monotonic() - t0 >= 0.3
     for name in (master, slave):
         assert [b.volume for b in blocks[name]] == list(range(cfg.volumes))
@@ -609,3 +609,11 @@ def test_handheld_motion_has_a_tremor_peak_at_8_to_12_hz(seed):
 def test_handheld_motion_is_a_pure_function_of_the_seed():
     assert np.array_equal(handheld(1), handheld(1))
     assert not np.allclose(centre_displacement_m(handheld(1)), centre_displacement_m(handheld(2)), atol=1e-6)
+
+
+def test_burst_with_a_missed_trigger_still_downloads_what_the_slave_acquired(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = start_session(make_units, cfg, rendered, faults=FaultSettings(slave_missed_triggers=(7,)), mode="burst")
+    # the slave's last volume would need a trigger after the master's last: it has one fewer
+    assert [b.volume for b in read_whole_run(units[slave])] == list(range(cfg.volumes - 1))
+    assert [b.volume for b in read_whole_run(units[master])] == list(range(cfg.volumes))

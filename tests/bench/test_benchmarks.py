@@ -26,6 +26,13 @@ def test_transport_benchmark():
     assert result["zenoh_shm_1"]["lost"] == 0 and result["zenoh_shm_0"]["lost"] == 0
 
 
+def test_usb_benchmark():
+    from tests.bench.bench_usb import LINK_BYTES_S, main
+
+    result = main(["--blocks", "200"])
+    assert result["usb_bytes_per_s"] > LINK_BYTES_S  # the host side keeps up with a real link
+
+
 def test_motion_benchmark():
     from tests.bench.bench_motion import main
 

@@ -62,7 +62,7 @@ def _endpoint_args(listen, connect) -> list[str]:
     return [a for e in listen for a in ("--listen", e)] + [a for e in connect for a in ("--connect", e)]
 
 
-def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int | None, listen=(), connect=(), debug: bool = False) -> int:
+def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int | None, listen=(), connect=(), debug: bool = False, view_port: int | None = None) -> int:
     volumes = volumes or cfg.volumes
     if volumes > cfg.volumes:
         from acquisition.cli import UsageError
@@ -89,13 +89,19 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             procs["recorder"] = _spawn(common + ["record", "--session", cfg.name, "--out", str(out), "--compression", cfg.recording.compression] + endpoints)
             if not _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs):
                 return _fail(node, procs, "startup", "the recorder did not start")
+            if view_port is not None:
+                procs["view"] = _spawn(common + ["view", "--session", cfg.name, "--port", str(view_port)] + endpoints)
+                if not _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S, procs):
+                    return _fail(node, procs, "startup", "the live view did not start")
             if cfg.processing.enabled:
                 procs["processing"] = _spawn(common + ["process", "--config", str(config_path)] + endpoints)
                 if not _wait_for(lambda: "processing" in watch.alive, STARTUP_TIMEOUT_S, procs):
                     return _fail(node, procs, "startup", "the processing node did not start")
             from acquisition.driver_node import default_sync_path
+            from drivers.trigger import reset_shared
 
             sync = default_sync_path(cfg)
+            reset_shared(sync)
             for u in sorted(cfg.units, key=lambda u: u.is_master):  # the slave first
                 procs[f"driver-{u.name}"] = _spawn(common + ["driver", str(config_path), "--unit", u.name, "--volumes", str(volumes), "--sync", str(sync)] + endpoints)
             code = _monitor(node, cfg, volumes, watch, procs)
@@ -107,6 +113,13 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             return 1
         finally:
             _finish_processing(node, procs.get("processing"), watch, complete)
+            if "view" in procs and procs["view"].poll() is None:
+                # before the recorder's finish, which waits for the session to fall quiet
+                procs["view"].send_signal(signal.SIGINT)
+                try:
+                    procs["view"].wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    pass  # killed below
             _finish_recorder(procs.get("recorder"), watch)
             for p in procs.values():
                 if p.poll() is None:

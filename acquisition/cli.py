@@ -120,7 +120,13 @@ def cmd_acquire(args) -> int:
     out = Path(args.out) if args.out else Path("out") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     if out.exists():
         raise UsageError(f"{out}: exists; choose another --out")
-    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug)
+    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug, args.view)
+
+
+def cmd_view(args) -> int:
+    from acquisition.view_node import run_view
+
+    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled())
 
 
 def cmd_replay(args) -> int:
@@ -264,8 +270,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("config")
     s.add_argument("--out", help="the MCAP recording (default out/<session>-<time>.mcap)")
     s.add_argument("--volumes", type=int, help="acquire only the first N volumes")
+    s.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT", help="also serve the live view to Foxglove on ws://127.0.0.1:PORT (default 8765)")
     _endpoints(s)
     s.set_defaults(run=cmd_acquire)
+
+    s = sub.add_parser("view", help="live view of a session for Foxglove (WebSocket server): MIPs, motion, localizations, events")
+    s.add_argument("--session", required=True)
+    s.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback only)")
+    s.add_argument("--port", type=int, default=8765, help="0 picks a free port")
+    _endpoints(s)
+    s.set_defaults(run=cmd_view)
 
     s = sub.add_parser("replay", help="republish a recording on its zenoh keys")
     s.add_argument("file")

@@ -10,6 +10,7 @@ before the first block is sent.
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 from acquisition.network import open_session
@@ -29,11 +30,15 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
     with open_session(listen, connect) as z:
         node = Node(z, session, "replay")
         config_frames = [renamed(c, new_session) if new_session else c for c in _recorded_config(path, recorded)]
-        queryable = z.declare_queryable(topics.config(session), lambda q: [q.reply(q.key_expr, c) for c in config_frames[:1]])
-        # Consumers of the session (a recorder, a processing node) take the channel data:
-        # until one subscribes to it, what is sent reaches nobody.
-        for unit in UNIT_NAMES:
-            node.wait_for_subscribers(topics.rf(session, unit), SUBSCRIBER_WAIT_S)
+        asked = threading.Event()
+
+        def answer(query) -> None:
+            asked.set()
+            for c in config_frames[:1]:
+                query.reply(query.key_expr, c)
+
+        queryable = z.declare_queryable(topics.config(session), answer)
+        _wait_for_consumers(node, session, asked)
         node.state = "replaying"
         sent = 0
         try:
@@ -53,6 +58,22 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
             node.close()
     print(f"{path}: {sent} frames replayed on session {session!r}")
     return 0
+
+
+def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> None:
+    """Until a consumer's subscription has reached us, what is sent reaches nobody: wait
+    (bounded) for a subscriber of any of the session's keys, or for a config query. One
+    that asked for the config first (a processing node) subscribes to the channel data
+    next: then wait for that too."""
+    keys = [topics.config(session), *(topics.rf(session, u) for u in UNIT_NAMES), topics.volume(session, "bmode"), topics.motion(session), topics.loc(session), topics.event(session)]
+    deadline = time.monotonic() + SUBSCRIBER_WAIT_S
+    while time.monotonic() < deadline and not asked.is_set():
+        if any(node.wait_for_subscribers(k, 0.0) for k in keys):
+            return
+        time.sleep(0.01)
+    if asked.is_set():
+        for unit in UNIT_NAMES:
+            node.wait_for_subscribers(topics.rf(session, unit), max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
 
 
 def _recorded_config(path: Path, session: str) -> list[bytes]:

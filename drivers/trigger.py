@@ -22,6 +22,13 @@ from pathlib import Path
 import numpy as np
 
 _EPOCH, _LIMIT, _ARMED = 0, 1, 2  # int64 fields of the shared state; epoch 0 = not started
+_STATE_BYTES = 3 * 8
+
+
+def reset_shared(path: str | Path) -> None:
+    """A fresh shared trigger line (not started, slave not armed), before a session's
+    driver processes start: a killed run may have left its slave marked as armed."""
+    Path(path).write_bytes(bytes(_STATE_BYTES))
 
 
 class TriggerLine:
@@ -36,8 +43,8 @@ class TriggerLine:
             self._state = np.zeros(3, np.int64)
         else:
             path = Path(shared_path)
-            if not path.exists() or path.stat().st_size != 24:
-                path.write_bytes(bytes(24))
+            if not path.exists() or path.stat().st_size != _STATE_BYTES:
+                reset_shared(path)
             self._state = np.memmap(path, dtype=np.int64, mode="r+", shape=(3,))
 
     # -- slave side

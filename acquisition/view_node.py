@@ -1,0 +1,84 @@
+"""``ulaop view``: the session live in Foxglove, over foxglove-sdk's WebSocket server.
+
+It subscribes to the session's result frames (volumes, motion, truth, localizations,
+events), turns each into the same ``/viz/...`` messages a recording holds
+(:func:`recordings.viz.viz_messages`) and logs them on the server's channels, declared up
+front so a client that connects first sees every topic advertised. It never subscribes to
+the channel data: a viewer must not add load where the units' data flow. Frames are
+decoded and checked by the codec (SPEC section 4); a bad one is counted and skipped.
+Serves on loopback by default (``--host`` to widen it).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import foxglove
+import foxglove.messages as fm
+
+from acquisition.network import open_session
+from acquisition.node import Node
+from recordings import frame, topics
+from recordings.viz import MESSAGE_ENCODING, VIZ_TOPICS, viz_messages
+
+DEFAULT_PORT = 8765
+
+
+class ViewServer:
+    """A Foxglove WebSocket server with one channel per ``/viz`` topic, in its own context."""
+
+    def __init__(self, host: str, port: int, name: str):
+        self.context = foxglove.Context()
+        self.channels = {topic: foxglove.Channel(topic, schema=getattr(fm, schema.split(".", 1)[1]).get_schema(), message_encoding=MESSAGE_ENCODING, context=self.context) for topic, schema in VIZ_TOPICS.items()}
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    def show(self, f: frame.Frame) -> int:
+        """Log a frame's views; returns how many messages went out."""
+        views = viz_messages(f)
+        for v in views:
+            self.channels[v.topic].log(v.data, log_time=v.stamp_ns)
+        return len(views)
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    view = ViewServer(host, port, f"ulaop {session}")
+    print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
+    lock = threading.Lock()
+    with open_session(listen, connect) as z:
+        node = Node(z, session, "view")
+        node.counters["port"] = view.port
+
+        def on_frame(sample) -> None:
+            try:
+                f = frame.decode(sample.payload.to_bytes())
+                with lock:
+                    node.counters[f"{f.kind}_frames"] += 1
+                    node.counters["messages"] += view.show(f)
+            except (frame.FrameError, ValueError, KeyError) as exc:
+                with lock:
+                    node.counters["bad_frames"] += 1
+                node.event("warning", "bad_frame", f"{sample.key_expr}: {exc}")
+
+        keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
+        subs = [z.declare_subscriber(k, on_frame) for k in keys]
+        node.state = "running"
+        try:
+            while not stop.wait(0.5):
+                with lock:
+                    node.publish_status()
+        finally:
+            for s in subs:
+                s.undeclare()
+            node.state = "stopped"
+            node.close()
+            view.stop()
+    return 0
+

@@ -76,13 +76,15 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             render(cfg, progress=lambda k, n: bar.update(k))
 
     watch = SessionWatch()
-    with open_session(listen or cfg.network.listen, connect or cfg.network.connect) as z:
+    if not (listen or connect):  # endpoints on the command line replace the config's
+        listen, connect = cfg.network.listen, cfg.network.connect
+    with open_session(listen, connect, cfg.network) as z:
         node = Node(z, cfg.name, "acquire")
         subs = _watch(z, cfg.name, watch)
         # The children join through this process's endpoints (or the loopback hub).
-        listen, connect = listen or cfg.network.listen, connect or cfg.network.connect
         endpoints = _endpoint_args((), [*reachable(listen), *connect])
         common = ["--debug"] if debug else []
+        endpoints += ["--network", str(config_path)]  # the session's credentials and TLS for every node
         procs: dict[str, subprocess.Popen] = {}
         complete = False  # every volume acquired: the processing node may take them all in
         try:

@@ -15,7 +15,7 @@ import time
 import traceback
 from pathlib import Path
 
-from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, load_config
+from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, load_config, load_network
 from acquisition.network import NetworkError
 from recordings.mcap_io import RecordingError
 from drivers.interface import UnitError
@@ -91,7 +91,7 @@ def cmd_driver(args) -> int:
 
     cfg = load_config(args.config)
     stop = _until_signalled()
-    return run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop)
+    return run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop, _security(args, cfg))
 
 
 def cmd_record(args) -> int:
@@ -102,7 +102,7 @@ def cmd_record(args) -> int:
     if out.exists() and not args.force:
         raise UsageError(f"{out}: exists (use --force to overwrite)")
     stop = _until_signalled()
-    with open_session(args.listen, args.connect) as z:
+    with open_session(args.listen, args.connect, _security(args)) as z:
         rec = Recorder(z, args.session, out, args.compression)
         try:
             while not stop.wait(0.2):
@@ -120,13 +120,15 @@ def cmd_acquire(args) -> int:
     out = Path(args.out) if args.out else Path("out") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     if out.exists():
         raise UsageError(f"{out}: exists; choose another --out")
+    if args.network:
+        raise UsageError("acquire: the session config's [network] table is its network (its nodes get --network CONFIG)")
     return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug, args.view)
 
 
 def cmd_view(args) -> int:
     from acquisition.view_node import run_view
 
-    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled())
+    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args))
 
 
 def cmd_replay(args) -> int:
@@ -136,7 +138,7 @@ def cmd_replay(args) -> int:
     rate = None if args.max else args.rate
     if rate is not None and rate <= 0:
         raise UsageError(f"--rate {rate}: must be positive")
-    return run_replay(Path(args.file), rate, args.session, args.listen, args.connect, _until_signalled())
+    return run_replay(Path(args.file), rate, args.session, args.listen, args.connect, _until_signalled(), _security(args))
 
 
 def cmd_info(args) -> int:
@@ -196,7 +198,7 @@ def cmd_process(args) -> int:
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
     cfg = load_config(args.config) if args.config else None
     stop = _until_signalled()
-    with open_session(args.listen, args.connect) as z:
+    with open_session(args.listen, args.connect, _security(args, cfg)) as z:
         if cfg is None:
             cfg = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
             if cfg is None and stop.is_set():
@@ -234,6 +236,14 @@ def _readable(path: str) -> None:
 def _endpoints(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--network", metavar="FILE", help="a TOML file whose [network] table gives authentication and TLS (a session config will do)")
+
+
+def _security(args, cfg=None):
+    """The network security of a node: ``--network FILE``, else its session config's."""
+    if args.network:
+        return load_network(args.network)
+    return cfg.network if cfg is not None else None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -72,8 +72,21 @@ class ProcessingSettings:
 
 @dataclass(frozen=True)
 class NetworkSettings:
+    """zenoh endpoints and, for a network beyond loopback, who may join and how links are
+    encrypted. Secrets are never in the config (it is recorded): only paths to files."""
+
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    user: str | None = None  # this node's zenoh user name
+    password_file: str | None = None  # holds this node's password (one line)
+    users_file: str | None = None  # zenoh's "user:password" lines: who may connect
+    tls_ca: str | None = None  # PEM: the lab's certificate authority
+    tls_certificate: str | None = None  # PEM: this host's certificate (signed by tls_ca)
+    tls_private_key: str | None = None  # PEM: its private key
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_ca is not None
 
 
 @dataclass(frozen=True)
@@ -446,12 +459,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     )
     t.finish()
 
-    t = root.table("network")
-    network = NetworkSettings(
-        listen=t.get("listen", _list_of(_string), ()),
-        connect=t.get("connect", _list_of(_string), ()),
-    )
-    t.finish()
+    network = _network(root.table("network"))
 
     t = root.table("recording")
     recording = RecordingSettings(compression=t.get("compression", _choice(*COMPRESSIONS), "lz4"))
@@ -484,6 +492,37 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     cfg = SessionConfig(name, volumes, probe_settings, sequence, receive, tuple(units), sim, processing, network, recording, faults, link)
     validate(cfg, source)
     return cfg
+
+
+def _existing_file(v) -> str:
+    path = _string(v)
+    if not Path(path).is_file():
+        raise ValueError(f"{path!r}: no such file")
+    return path
+
+
+def _network(t: _Table) -> NetworkSettings:
+    files = {k: t.get(k, _existing_file, None) for k in ("password_file", "users_file", "tls_ca", "tls_certificate", "tls_private_key")}
+    network = NetworkSettings(listen=t.get("listen", _list_of(_string), ()), connect=t.get("connect", _list_of(_string), ()), user=t.get("user", _string, None), **files)
+    t.finish()
+    if (network.user is None) != (network.password_file is None) or (network.user is not None and network.users_file is None):
+        raise t.error("user", "user, password_file and users_file go together (zenoh user/password authentication)")
+    tls = [network.tls_ca, network.tls_certificate, network.tls_private_key]
+    if any(tls) and not all(tls):
+        raise t.error("tls_ca", "tls_ca, tls_certificate and tls_private_key go together")
+    return network
+
+
+def load_network(path: str | Path) -> NetworkSettings:
+    """The [network] table of a TOML file (a session config or a host's network file)."""
+    source = str(path)
+    try:
+        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError("file", f"cannot read ({exc.strerror})", source) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
+    return _network(_Table(raw, "", source).table("network"))
 
 
 def _table(v) -> dict:

@@ -64,14 +64,16 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path | None) -> tup
     return UsbUnit(unit.name, unit.serial, backend=bus), rendered
 
 
-def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None) -> int:
+def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None) -> int:
     """Run one unit for the session; returns the exit code (0 done, 1 lost or failed)."""
     stop = stop or threading.Event()
     volumes = volumes or cfg.volumes
     session_cfg = dataclasses.replace(cfg, volumes=volumes)
     unit_settings = cfg.unit(unit_name)
     driver, rendered = open_unit(cfg, unit_name, sync_path)
-    with open_session(listen or cfg.network.listen, connect or cfg.network.connect) as z:
+    if not (listen or connect):  # endpoints on the command line replace the config's
+        listen, connect = cfg.network.listen, cfg.network.connect
+    with open_session(listen, connect, security or cfg.network) as z:
         node = Node(z, cfg.name, f"driver-{unit_name}")
         queryable = None
         try:

@@ -23,11 +23,11 @@ from recordings.replay import frame_messages, paced, renamed
 SUBSCRIBER_WAIT_S = 10.0  # for a consumer's subscription to reach the new publisher
 
 
-def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None) -> int:
+def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
     stop = stop or threading.Event()
     recorded = next(_session_of(path))
     session = new_session or recorded
-    with open_session(listen, connect) as z:
+    with open_session(listen, connect, security) as z:
         node = Node(z, session, "replay")
         config_frames = [renamed(c, new_session) if new_session else c for c in _recorded_config(path, recorded)]
         asked = threading.Event()

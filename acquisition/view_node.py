@@ -47,12 +47,12 @@ class ViewServer:
         self.server.stop()
 
 
-def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None) -> int:
+def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
     stop = stop or threading.Event()
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
     lock = threading.Lock()
-    with open_session(listen, connect) as z:
+    with open_session(listen, connect, security) as z:
         node = Node(z, session, "view")
         node.counters["port"] = view.port
 

@@ -434,6 +434,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         speckle_density_per_mm3=t.get("speckle_density_per_mm3", _number, d.speckle_density_per_mm3, lambda v: 0 <= v <= 100),
         pacing=t.get("pacing", _choice("realtime", "fast"), d.pacing),
         cache_dir=t.get("cache_dir", _string, d.cache_dir),
+        loop_volumes=t.get("loop_volumes", _integer, d.loop_volumes, lambda v: v >= 0),
     )
     t.finish()
 

@@ -21,7 +21,7 @@ def session_physics(cfg: SessionConfig) -> SessionPhysics:
         sequence=cfg.sequence,
         units=cfg.units,
         sim=cfg.sim,
-        volumes=cfg.volumes,
+        volumes=min(cfg.volumes, cfg.sim.loop_volumes) if cfg.sim.loop_volumes else cfg.volumes,
         depth_m=cfg.receive.depth_m,
         half_width_m=cfg.receive.half_width_m,
     )

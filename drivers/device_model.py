@@ -120,8 +120,8 @@ class SimulatedHardware:
         if mode == "burst" and session_bytes > self.memory_bytes:
             raise UnitStateError(f"unit {self.name}: burst of {session_bytes / 1e9:.3g} GB does not fit its {self.memory_bytes / 1e9:.3g} GB memory")
         shape = self.rendered.rf[self.name].shape
-        if volumes > shape[0] or shape[1:] != (sequence.n_tx, 256, sequence.n_samples):
-            raise UnitStateError(f"unit {self.name}: sequence does not match the simulated session ({shape[0]} volumes of {shape[1:]})")
+        if shape[1:] != (sequence.n_tx, 256, sequence.n_samples):
+            raise UnitStateError(f"unit {self.name}: sequence does not match the simulated session (volumes of {shape[1:]})")
         self.unit, self.sequence, self.volumes, self.mode = unit, sequence, volumes, mode
         self.machine.advance("configure")
 
@@ -235,8 +235,9 @@ class SimulatedHardware:
         data = np.empty((n_tx, 256, self.sequence.n_samples), np.int16)
         for i, event in enumerate(events):
             # A unit fires its own sequence by its own event count; a slave that missed a
-            # trigger thus fires angle i during the master's event i + 1.
-            src_volume = min(event // n_tx, self.rendered.volumes - 1)
+            # trigger thus fires angle i during the master's event i + 1. Past the rendered
+            # volumes the scene loops (a soak session renders a few and plays them on).
+            src_volume = (event // n_tx) % self.rendered.volumes
             data[i] = self.rendered.rf[self.name][src_volume, i]
         crc = crc32(data)
         if (self.name, volume) in self.faults.corrupt:

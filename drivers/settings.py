@@ -114,6 +114,7 @@ class SimSettings:
     bubble_gain_db: float = 20.0  # bubble echo peak over a unit tissue scatterer's
     speckle_density_per_mm3: float = 6.0
     pacing: str = "realtime"  # "realtime" (triggers at the PRF) | "fast"
+    loop_volumes: int = 0  # > 0: render only this many volumes and play them in a loop (long soak sessions)
     cache_dir: str | None = None  # default: $ULAOP_CACHE or ~/.cache/ulaop-stream
 
 

@@ -58,6 +58,8 @@ class RenderedSession:
     truth_index: np.ndarray  # int64 [volumes + 1]: rows of volume k are index[k]:index[k+1]
 
     def truth(self, volume: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pose and bubbles of ``volume`` (a session longer than the rendering loops it)."""
+        volume %= self.volumes
         lo, hi = self.truth_index[volume], self.truth_index[volume + 1]
         return self.poses[volume], np.asarray(self.truth_rows[lo:hi])
 

@@ -617,3 +617,13 @@ def test_burst_with_a_missed_trigger_still_downloads_what_the_slave_acquired(mak
     # the slave's last volume would need a trigger after the master's last: it has one fewer
     assert [b.volume for b in read_whole_run(units[slave])] == list(range(cfg.volumes - 1))
     assert [b.volume for b in read_whole_run(units[master])] == list(range(cfg.volumes))
+
+
+def test_a_session_longer_than_the_rendering_plays_it_in_a_loop(make_units, cfg, rendered):
+    longer = dataclasses.replace(cfg, volumes=2 * rendered.volumes + 1)
+    blocks = read_session(start_session(make_units, longer, rendered))
+    for name, got in blocks.items():
+        assert [b.volume for b in got] == list(range(longer.volumes))
+        for b in got:
+            assert np.array_equal(b.data, rendered.rf[name][b.volume % rendered.volumes])
+    assert np.array_equal(rendered.truth(rendered.volumes + 2)[0], rendered.truth(2)[0])

@@ -33,6 +33,16 @@ def test_usb_benchmark():
     assert result["usb_bytes_per_s"] > LINK_BYTES_S  # the host side keeps up with a real link
 
 
+def test_soak(tmp_path):
+    """Ten minutes at 333 volumes/s with processing and recording (26 GB of disk)."""
+    from tests.bench.soak import main
+
+    r = main(["--minutes", "10", "--out", str(tmp_path)])
+    assert r["exit"] == 0 and r["lost"] == 0 and r["rf_blocks"] == {"A": r["volumes"], "B": r["volumes"]}
+    for name, m in r["memory_mb"].items():
+        assert m["end"] <= 1.1 * m["after_1_min"] + 50, name  # bounded: no growth after warm-up
+
+
 def test_motion_benchmark():
     from tests.bench.bench_motion import main
 

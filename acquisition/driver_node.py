@@ -155,7 +155,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             node.counters["bytes"] += block.data.nbytes
         status = driver.status()
         node.counters["backlog"] = status.backlog
-        for k, v in getattr(driver, "link_counters", {}).items():
+        for k, v in driver.link_counters.items():
             node.counters[f"link_{k}"] = v  # assigned: Counter.update would add
         elapsed = max(time.monotonic() - t_start, 1e-9)
         node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters["bytes"] / elapsed}

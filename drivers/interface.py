@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import abc
 import enum
+from collections.abc import Mapping
+from types import MappingProxyType
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.settings import ProbeSettings, SequenceSettings, UnitSettings
+from recordings.frame import crc32
 
 
 class UnitState(enum.Enum):
@@ -66,6 +69,15 @@ class Block:
     crc32: int  # computed by the unit over ``data`` as it left its memory
 
 
+def verified(block: Block | None) -> Block | None:
+    """The block if its payload matches the unit's CRC (every backend checks, on the host)."""
+    if block is not None:
+        actual = crc32(block.data)
+        if actual != block.crc32:
+            raise BlockCorrupt(block.unit, block.volume, block.crc32, actual)
+    return block
+
+
 @dataclass(frozen=True)
 class UnitStatus:
     unit: str
@@ -82,6 +94,7 @@ class UnitDriver(abc.ABC):
     """A ULA-OP 256 unit, as the acquisition layer sees it."""
 
     name: str
+    link_counters: Mapping[str, int] = MappingProxyType({})  # the link's recoveries, by kind (USB)
 
     @abc.abstractmethod
     def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:

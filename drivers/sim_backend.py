@@ -11,11 +11,10 @@ import time
 
 from drivers import safety
 from drivers.device_model import EndpointStall, LinkDown, SimulatedHardware
-from drivers.interface import Block, BlockCorrupt, UnitDriver, UnitState, UnitStatus
+from drivers.interface import Block, UnitDriver, UnitState, UnitStatus, verified
 from drivers.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.sim_cache import RenderedSession
 from drivers.trigger import TriggerLine
-from recordings.frame import crc32
 
 
 class SimulatedUnit(UnitDriver):
@@ -41,11 +40,7 @@ class SimulatedUnit(UnitDriver):
         except LinkDown as down:
             time.sleep(max(0.0, min(timeout_s, down.until - time.monotonic())))  # nor a cable
             return None
-        if block is not None:
-            actual = crc32(block.data)
-            if actual != block.crc32:
-                raise BlockCorrupt(self.name, block.volume, block.crc32, actual)
-        return block
+        return verified(block)
 
     def stop(self) -> None:
         self.hardware.stop()

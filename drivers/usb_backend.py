@@ -25,9 +25,8 @@ import usb.util
 
 from drivers import safety
 from drivers import usb_protocol as proto
-from drivers.interface import Block, BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus
+from drivers.interface import Block, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus, verified
 from drivers.settings import ProbeSettings, SequenceSettings, UnitSettings
-from recordings.frame import crc32
 
 RECONNECT_TIMEOUT_S = 5.0  # how long a unit may be off the bus before it counts as lost
 RECONNECT_POLL_S = 0.05
@@ -203,12 +202,7 @@ class UsbUnit(UnitDriver):
         self._command(proto.START)
 
     def read_block(self, timeout_s: float) -> Block | None:
-        block = self._with_retries(lambda: self._read_record(max(1, round(timeout_s * 1000))))
-        if block is not None:
-            actual = crc32(block.data)
-            if actual != block.crc32:
-                raise BlockCorrupt(self.name, block.volume, block.crc32, actual)
-        return block
+        return verified(self._with_retries(lambda: self._read_record(max(1, round(timeout_s * 1000)))))
 
     def stop(self) -> None:
         self._command(proto.STOP)

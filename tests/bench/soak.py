@@ -9,7 +9,8 @@ plane wave per volume at 333 Hz, 128 samples (43.7 MB/s, 26 GB in 10 min); the p
 9-angle sequence (2.36 GB/s) needs a lab PC (README). Reported: every process's resident
 memory over the run (bounded: the end within 10% of the level after the first minute),
 losses (rf blocks per unit, seq gaps), and latency percentiles from the last trigger of a
-volume to its block in the recorder, and to its processed volume.
+volume to its block in the recorder, and to its processed volume. Memory is sampled while
+the drivers run; the orchestrator's summary of the recording afterwards is reported apart.
 """
 
 from __future__ import annotations
@@ -105,14 +106,19 @@ def main(argv=None) -> dict:
     print(f"soak: {volumes} volumes at {VOLUME_RATE_HZ:.1f} volumes/s ({args.minutes:g} min), recording to {rec}", flush=True)
     t0 = time.monotonic()
     acq = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "acquire", str(cfg_path), "--out", str(rec)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    memory: dict[str, list[tuple[float, float]]] = {}
+    memory: dict[str, list[tuple[float, float]]] = {}  # while the drivers run: the session proper
+    summary_mb = 0.0  # the orchestrator afterwards, reading the recording back for its summary
     while acq.poll() is None:
         time.sleep(SAMPLE_S)
         now = time.monotonic() - t0
-        for name, pid in {"acquire": acq.pid, **node_pids()}.items():
+        pids = node_pids()
+        acquiring = any(name.startswith("driver") for name in pids)
+        for name, pid in {"acquire": acq.pid, **pids}.items():
             mb = rss_mb(pid)
-            if mb is not None:
+            if mb is not None and acquiring:
                 memory.setdefault(name, []).append((now, mb))
+            elif mb is not None and name == "acquire":
+                summary_mb = max(summary_mb, mb)
     log = acq.stdout.read()
     wall = time.monotonic() - t0
     info = inspect(rec)
@@ -141,6 +147,7 @@ def main(argv=None) -> dict:
         "latency_to_processed_volume_ms": percentiles(to_volume) if to_volume else None,
         "processing": {k: final.get(k, 0) for k in ("assembled", "processed", "skipped", "incomplete", "localizations")},
         "memory_mb": {},
+        "acquire_summary_mb": summary_mb,
     }
     for name, series in sorted(memory.items()):
         after_1min = [mb for t, mb in series if t >= 60.0] or [series[-1][1]]
@@ -154,7 +161,8 @@ def main(argv=None) -> dict:
             print(f"{key}: p50 {p['p50']:.1f}, p95 {p['p95']:.1f}, p99 {p['p99']:.1f}, max {p['max']:.1f} ms (n {p['n']})")
     print(f"processing: {result['processing']}")
     for name, m in result["memory_mb"].items():
-        print(f"memory {name:<12} after 1 min {m['after_1_min']:7.0f} MB, end {m['end']:7.0f} MB, max {m['max']:7.0f} MB")
+        print(f"memory {name:<12} after 1 min {m['after_1_min']:7.0f} MB, end {m['end']:7.0f} MB, max {m['max']:7.0f} MB (while acquiring)")
+    print(f"memory acquire afterwards, summarising the recording: {summary_mb:.0f} MB")
     return result
 
 

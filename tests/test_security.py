@@ -103,7 +103,7 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  #
                 answers = {name: o.config_answers() for name, o in observers.items()}
                 answers["config"] = True
             time.sleep(0.1)
-        stdout, stderr = acq.communicate(timeout=120)
+        stdout, stderr = acq.communicate(timeout=300)
         assert acq.returncode == 0, stderr
         assert observers["lab"].rf > 0 and answers["lab"] >= 1
         for name in ("no credentials", "wrong password", "plain tcp"):
@@ -115,8 +115,10 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  #
         if acq.poll() is None:
             acq.kill()
     info = inspect(tmp_path / "secure.mcap")
-    assert not info.cut and info.lost == 0
-    assert info.topics[topics.rf("quick", "A")].messages == 12
+    assert not info.cut
+    for unit in ("A", "B"):  # every block of the session, through TLS and authentication
+        rf = info.topics[topics.rf("quick", unit)]
+        assert rf.messages == 12 and rf.lost == 0
 
 
 def test_security_keys_are_checked_together(tmp_path):

@@ -258,7 +258,7 @@ def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path
 
 
 def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env):
-    cfg_path = slow_config(tmp_path, prf_hz=20.0, volumes=24)
+    cfg_path = slow_config(tmp_path, prf_hz=20.0, volumes=80)  # 20 s: the Ctrl-C lands mid-session even on a loaded machine
     out = tmp_path / "interrupted.mcap"
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", free_endpoint(), env=env)
     deadline = time.monotonic() + 120
@@ -270,7 +270,7 @@ def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env)
     info = inspect(out)
     assert not info.cut
     rf = info.topics[topics.rf("quick", "A")]
-    assert 0 < rf.messages < 24 and rf.lost == 0
+    assert 0 < rf.messages < 80 and rf.lost == 0
 
 
 def test_process_from_a_recording_adds_a_beamformed_volume_per_volume(tmp_path, env):

@@ -126,6 +126,11 @@ class UsbUnit(UnitDriver):
                 return action()
             except _Recovered:
                 continue
+            except usb.core.USBError as exc:  # the link failed again while being put right
+                try:
+                    self._recover(exc)
+                except _Recovered:
+                    continue
         raise UnitError(f"unit {self.name}: the USB link failed {MAX_LINK_RETRIES} times in a row")
 
     def _command(self, request: int, data: bytes = b"") -> None:

@@ -68,6 +68,13 @@ class Node:
             time.sleep(0.01)
         return True
 
+    def wait_for_recorder(self, timeout_s: float) -> bool:
+        """Wait until a recorder's subscription has reached this node, so that its first
+        status is recorded. Only a whole-session subscriber (a recorder) covers the config
+        key: other consumers query the config, and the orchestrator's subscription to
+        every status would otherwise satisfy the wait before the recorder's link is up."""
+        return self.wait_for_subscribers(topics.config(self.session_name), timeout_s)
+
     def put(self, key: str, data: bytes) -> None:
         self.publisher(key).put(data)
 

@@ -64,7 +64,7 @@ class ProcessingNode:
         rf_keys = {topics.rf(cfg.name, u.name) for u in cfg.units}
         self._subs = [z.declare_subscriber(k, self._on_rf) for k in sorted(rf_keys)]
         # a status sent before the recorder's subscription reaches us would show as a loss
-        self.node.wait_for_subscribers(topics.status(cfg.name, node_name), SUBSCRIBER_WAIT_S)
+        self.node.wait_for_recorder(SUBSCRIBER_WAIT_S)
         self.node.state = "running"
         self.node.publish_status(force=True)
         self._worker = threading.Thread(target=self._work, name="processing", daemon=True)

@@ -22,6 +22,7 @@ from recordings import frame, topics
 from recordings.viz import MESSAGE_ENCODING, VIZ_TOPICS, viz_messages
 
 DEFAULT_PORT = 8765
+RECORDER_WAIT_S = 5.0
 
 
 class ViewServer:
@@ -69,6 +70,7 @@ def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, li
 
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
         subs = [z.declare_subscriber(k, on_frame) for k in keys]
+        node.wait_for_recorder(RECORDER_WAIT_S)  # if one is coming: its first status would be lost
         node.state = "running"
         try:
             while not stop.wait(0.5):

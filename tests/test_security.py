@@ -115,7 +115,7 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  #
         if acq.poll() is None:
             acq.kill()
     info = inspect(tmp_path / "secure.mcap")
-    assert not info.cut
+    assert not info.cut and info.lost == 0
     for unit in ("A", "B"):  # every block of the session, through TLS and authentication
         rf = info.topics[topics.rf("quick", unit)]
         assert rf.messages == 12 and rf.lost == 0

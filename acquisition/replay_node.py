@@ -20,7 +20,7 @@ from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import frame_messages, paced, renamed
 
-SUBSCRIBER_WAIT_S = 10.0  # for a consumer's subscription to reach the new publisher
+SUBSCRIBER_WAIT_S = 30.0  # for a consumer to come up and its subscription to reach the new publisher (a node starting on a loaded host takes seconds)
 
 
 def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:

@@ -35,6 +35,7 @@ QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each f
 DRAIN_TIMEOUT_S = 120.0
 NO_RECORDER_LINGER_S = 2.0
 SUBSCRIBER_WAIT_S = 5.0
+SUMMARY_VOLUMES = 20  # volumes listed per kind of problem in the closing summary event
 
 
 def wait_for_config(z: zenoh.Session, session_name: str, timeout_s: float, stop: threading.Event) -> SessionConfig | None:
@@ -56,7 +57,7 @@ class ProcessingNode:
         self.pipeline = Pipeline(cfg)
         self.sync = Synchronizer(cfg.units)
         self.counts: Counter[str] = Counter()
-        self._problem_volumes: dict[str, list[int]] = {}
+        self._problem_volumes: dict[str, list[int]] = {}  # the first SUMMARY_VOLUMES of each kind
         self._queue: deque = deque()
         self._cv = threading.Condition()
         self._stopping = False
@@ -100,16 +101,17 @@ class ProcessingNode:
         with self._cv:
             self.counts[code] += 1
             n = self.counts[code]
-            if volume >= 0:
-                self._problem_volumes.setdefault(code, []).append(volume)
+            listed = self._problem_volumes.setdefault(code, []) if volume >= 0 else None
+            if listed is not None and len(listed) < SUMMARY_VOLUMES:
+                listed.append(volume)  # bounded: a unit lagging all session must not grow this
         if n in (1, 10, 100) or (n >= 1000 and n % 1000 == 0):
             self.node.event("warning", code, message if n == 1 else f"{message} ({n} so far)")
 
     def _summarise_problems(self) -> None:
         with self._cv:
-            lost = {code: sorted(v) for code, v in self._problem_volumes.items()}
+            lost = {code: (self.counts[code], sorted(v)) for code, v in self._problem_volumes.items()}
         if lost:
-            detail = "; ".join(f"{code} {len(v)}: volumes {v[:20]}{' ...' if len(v) > 20 else ''}" for code, v in sorted(lost.items()))
+            detail = "; ".join(f"{code} {n}: volumes {v}{' ...' if n > len(v) else ''}" for code, (n, v) in sorted(lost.items()))
             self.node.event("warning", "sync_summary", f"volumes not assembled or not clean: {detail}")
 
     # ---------------------------------------------------------------- worker

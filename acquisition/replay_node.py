@@ -25,17 +25,18 @@ SUBSCRIBER_WAIT_S = 30.0  # for a consumer to come up and its subscription to re
 
 def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
     stop = stop or threading.Event()
-    recorded = next(_session_of(path))
+    recorded, config = _session_and_config(path)
     session = new_session or recorded
+    if config is not None and new_session:
+        config = renamed(config, new_session)
     with open_session(listen, connect, security) as z:
         node = Node(z, session, "replay")
-        config_frames = [renamed(c, new_session) if new_session else c for c in _recorded_config(path, recorded)]
         asked = threading.Event()
 
         def answer(query) -> None:
             asked.set()
-            for c in config_frames[:1]:
-                query.reply(query.key_expr, c)
+            if config is not None:
+                query.reply(query.key_expr, config)
 
         queryable = z.declare_queryable(topics.config(session), answer)
         _wait_for_consumers(node, session, asked)
@@ -76,22 +77,18 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
             node.wait_for_subscribers(topics.rf(session, unit), max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
 
 
-def _recorded_config(path: Path, session: str) -> list[bytes]:
-    """The session's config frame, if it was recorded (it comes before the channel data)."""
-    data_prefix = topics.rf(session, "")
+def _session_and_config(path: Path) -> tuple[str, bytes | None]:
+    """The recorded session name (from the first frame topic) and its config frame, if it
+    was recorded (it comes before the channel data)."""
+    session = None
     for m in frame_messages(iter_frames(path)):
+        session = session or topics.session_of(m.topic)
+        if session is None:
+            continue
         if m.topic == topics.config(session):
-            return [m.data]
-        if m.topic.startswith(data_prefix):
-            return []
-    return []
-
-
-def _session_of(path: Path):
-    """The recorded session name (from the first frame topic)."""
-    for m in frame_messages(iter_frames(path)):
-        s = topics.session_of(m.topic)
-        if s:
-            yield s
-            return
-    raise frame.FrameError(f"{path}: holds no ulaop frames", "header")
+            return session, m.data
+        if m.topic.startswith(topics.rf(session, "")):
+            return session, None
+    if session is None:
+        raise frame.FrameError(f"{path}: holds no ulaop frames", "header")
+    return session, None

@@ -20,14 +20,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.settings import MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
 from drivers import safety
 from processing import acoustics, probe
 
 SCENES = ("points", "wire", "speckle", "paper")
 UNIT_NAMES = ("A", "B")
 N_ELEMENTS = 512
-N_CHANNELS = 256
 SESSION_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # it becomes a zenoh key segment
 COMPRESSIONS = ("lz4", "zstd", "none")
 MOTION_MODES = ("affine", "two-stage", "none")  # the motion frame's stage (SPEC section 4)
@@ -565,7 +564,7 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
     if [u.name for u in units] != list(UNIT_NAMES):
         fail("units", f"expected units A and B, got {[u.name for u in units]}")
     for u in units:
-        problem = _element_problem(u.elements, N_CHANNELS, probe_s.grid)
+        problem = _element_problem(u.elements, CHANNELS_PER_UNIT, probe_s.grid)
         if problem:
             fail(f"units.{u.name}.elements", problem)
     roles = [u.role for u in units]
@@ -636,7 +635,7 @@ def acquisition_mode(cfg: SessionConfig) -> str:
 def derived_figures(cfg: SessionConfig) -> dict[str, float]:
     """What the config implies for the hardware, the link and the host (SI units)."""
     seq = cfg.sequence
-    bytes_per_volume_unit = seq.n_tx * N_CHANNELS * seq.n_samples * 2
+    bytes_per_volume_unit = seq.bytes_per_volume
     t_end = seq.t0_s + seq.n_samples / seq.fs_hz
     event = acoustics.event_duration_s(seq.directions(), cfg.probe.element_positions(), seq.sound_speed_m_s, t_end)
     return {

@@ -116,7 +116,7 @@ class SimulatedHardware:
         safety.check_sequence(self.name, sequence, probe)  # the firmware's own check
         if mode not in MODES:
             raise UnitStateError(f"unit {self.name}: unknown acquisition mode {mode!r}")
-        session_bytes = volumes * sequence.n_tx * 256 * sequence.n_samples * 2
+        session_bytes = volumes * sequence.bytes_per_volume
         if mode == "burst" and session_bytes > self.memory_bytes:
             raise UnitStateError(f"unit {self.name}: burst of {session_bytes / 1e9:.3g} GB does not fit its {self.memory_bytes / 1e9:.3g} GB memory")
         shape = self.rendered.rf[self.name].shape

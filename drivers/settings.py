@@ -13,6 +13,7 @@ import numpy as np
 from processing import acoustics, probe
 
 MASTER_CLOCK_HZ = 78.125e6  # ULA-OP 256 sampling clock; receive rates are this / integer
+CHANNELS_PER_UNIT = 256
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,11 @@ class SequenceSettings:
     @property
     def n_tx(self) -> int:
         return len(self.angles_rad)
+
+    @property
+    def bytes_per_volume(self) -> int:
+        """One unit's channel data of one volume: n_tx x 256 channels x n_samples int16."""
+        return self.n_tx * CHANNELS_PER_UNIT * self.n_samples * 2
 
     @property
     def volume_rate_hz(self) -> float:

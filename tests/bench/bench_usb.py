@@ -77,7 +77,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     cfg = load_config(builtin_config_path("paper"))
     rendered = synthetic_session(cfg, args.blocks)
-    block_bytes = cfg.sequence.n_tx * 256 * cfg.sequence.n_samples * 2
+    block_bytes = cfg.sequence.bytes_per_volume
     print(f"USB path vs simulated backend: {args.blocks} blocks of {block_bytes / 1e6:.2f} MB per run, median of {args.runs} after a warm-up")
     medians = {}
     for backend in ("sim", "usb-virtual"):

@@ -76,8 +76,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             render(cfg, progress=lambda k, n: bar.update(k))
 
     watch = SessionWatch()
-    if not (listen or connect):  # endpoints on the command line replace the config's
-        listen, connect = cfg.network.listen, cfg.network.connect
+    listen, connect = cfg.network.endpoints(listen, connect)
     with open_session(listen, connect, cfg.network) as z:
         node = Node(z, cfg.name, "acquire")
         subs = _watch(z, cfg.name, watch)

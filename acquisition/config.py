@@ -87,6 +87,10 @@ class NetworkSettings:
     def tls(self) -> bool:
         return self.tls_ca is not None
 
+    def endpoints(self, listen=(), connect=()) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(listen, connect): endpoints given on a command line replace these, as a pair."""
+        return (tuple(listen), tuple(connect)) if (listen or connect) else (self.listen, self.connect)
+
 
 @dataclass(frozen=True)
 class RecordingSettings:

@@ -71,8 +71,7 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
     session_cfg = dataclasses.replace(cfg, volumes=volumes)
     unit_settings = cfg.unit(unit_name)
     driver, rendered = open_unit(cfg, unit_name, sync_path)
-    if not (listen or connect):  # endpoints on the command line replace the config's
-        listen, connect = cfg.network.listen, cfg.network.connect
+    listen, connect = cfg.network.endpoints(listen, connect)
     with open_session(listen, connect, security or cfg.network) as z:
         node = Node(z, cfg.name, f"driver-{unit_name}")
         queryable = None

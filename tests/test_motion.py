@@ -17,6 +17,7 @@ import numba as nb
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from scipy.special import spence
 
 from processing.beamform import VolumeGrid
 from processing.motion import FfdResult, MotionTracker, map_to_reference, register_ffd, register_rigid, rigid_template
@@ -208,10 +209,22 @@ def test_tracker_follows_a_handheld_like_sequence(scene):
     assert np.mean(iterations) <= 4
 
 
+def log_speckle_correlation(decorrelation: float) -> float:
+    """Correlation of the log-envelopes (dB) of two fully developed speckle patterns whose
+    complex fields correlate by rho: (6 / pi^2) Li2(|rho|^2). The scene keeps a fraction
+    sqrt(1 - d) of its scatterers, so |rho|^2 = 1 - d; scipy's spence(x) is Li2(1 - x)."""
+    return 6.0 / np.pi**2 * float(spence(decorrelation))
+
+
 def test_quality_falls_with_decorrelation(scene, template):
     truth = truth_pose((0.5, 0.0, 0.0), (60e-6, 0.0, 0.0))
-    q = [register_rigid(template, scene.bmode(truth, decorrelation=d), GRID, init=truth).quality for d in (0.05, 0.3, 0.6)]
+    decorrelations = (0.05, 0.3, 0.6)
+    q = [register_rigid(template, scene.bmode(truth, decorrelation=d), GRID, init=truth).quality for d in decorrelations]
     assert 1.0 > q[0] > q[1] > q[2] > 0.0
+    # the quality is the dB volumes' correlation: the speckle statistics predict it (the
+    # dB floor, the clip and resampling after the motion move it by a few hundredths)
+    for d, quality in zip(decorrelations, q):
+        assert quality == pytest.approx(log_speckle_correlation(d), abs=0.05), d
 
 
 def test_rereferencing_tracker_composes_poses_against_volume_0(scene):

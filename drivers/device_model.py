@@ -30,6 +30,10 @@ ALLOWED = {
     "start": (S.ARMED,),
     "read": (S.RUNNING, S.STOPPED),
     "stop": (S.ARMED, S.RUNNING, S.STOPPED, S.FAULT),
+    # realignment after a slave missed a trigger (master: hold, resume; slave: rearm)
+    "hold": (S.RUNNING,),
+    "rearm": (S.RUNNING,),
+    "resume": (S.RUNNING, S.STOPPED),
 }
 NEXT = {"configure": S.CONFIGURED, "arm": S.ARMED, "start": S.RUNNING, "stop": S.STOPPED}
 UNIT_TEMPERATURE_C = 38.0  # a healthy unit's front-end temperature
@@ -99,6 +103,7 @@ class SimulatedHardware:
         self._link_down_until = 0.0  # monotonic time the cable is back
         self._replugged: set[int] = set()
         self._next_volume = 0  # next block the unit will acquire
+        self._aligned_at = 0  # a slave: the master event its own count was (re)armed at
         self._delivered = 0
         self._ready: deque[Block] = deque()
         self._late: list[_Pending] = []
@@ -127,7 +132,7 @@ class SimulatedHardware:
 
     def arm(self) -> None:
         self.machine.check("arm")
-        self._next_volume = self._delivered = 0
+        self._next_volume = self._delivered = self._aligned_at = 0
         self._ready.clear()
         self._late.clear()
         self._stalled.clear()  # a stall or replug fault happens once per run
@@ -152,6 +157,50 @@ class SimulatedHardware:
             self.trigger.slave_armed(False)
         self.machine.advance("stop")
 
+    def hold(self) -> int:
+        """Master: stop firing after the last transmit of the volume being fired; returns
+        that volume (-1 if none had started). Idempotent while holding."""
+        self._check_role("hold", master=True)
+        try:
+            at = self.trigger.hold(self.sequence.n_tx)
+        except ValueError as exc:
+            raise UnitStateError(f"unit {self.name}: cannot hold: {exc}") from None
+        return at // self.sequence.n_tx - 1
+
+    @property
+    def held_after(self) -> int | None:
+        """Master: the volume after which it holds, or None when it is not holding."""
+        at = self.trigger.holding_at
+        return None if at is None or not self.unit.is_master else at // self.sequence.n_tx - 1
+
+    def rearm(self, volume: int) -> None:
+        """Slave: restart its own event count aligned with the master's at ``volume``'s
+        first trigger, and acquire on from that volume (volumes between are never
+        acquired). A real unit is re-armed while the line is quiet, so the master must be
+        holding at exactly that trigger: re-armed while triggers flow, it could not know
+        which one is the first of ``volume``. ``volume == volumes`` ends the run."""
+        self._check_role("rearm", master=False)
+        n_tx = self.sequence.n_tx
+        if not self._next_volume <= volume <= self.volumes:
+            raise UnitStateError(f"unit {self.name}: cannot re-arm at volume {volume}: it is at volume {self._next_volume} of {self.volumes}")
+        if self.trigger.holding_at != volume * n_tx:
+            held = self.trigger.holding_at
+            where = "is not holding" if held is None else f"holds at event {held}"
+            raise UnitStateError(f"unit {self.name}: cannot re-arm at volume {volume}: the master {where}, not at that volume's first trigger (event {volume * n_tx}); hold it first")
+        self._next_volume = volume
+        self._aligned_at = volume * n_tx
+
+    def resume(self) -> None:
+        """Master: fire on after a hold (no-op when not holding)."""
+        self._check_role("resume", master=True)
+        self.trigger.resume()
+
+    def _check_role(self, command: str, master: bool) -> None:
+        self.machine.check(command)
+        if self.unit.is_master != master:
+            who = "the master" if master else "a slave"
+            raise UnitStateError(f"unit {self.name}: cannot {command}: only {who} does (this unit is the {self.unit.role})")
+
     def disconnect(self) -> None:
         self.machine.state = S.DISCONNECTED
 
@@ -169,7 +218,7 @@ class SimulatedHardware:
         deadline = time.monotonic() + timeout_s
         if not self.link_up():
             raise LinkDown(f"unit {self.name}: link down", self._link_down_until)
-        if self.mode == "burst" and not self.trigger.wait_finished(timeout_s):
+        if self.mode == "burst" and not self.trigger.wait_finished(timeout_s, self.unit.is_master):
             return None  # a burst is downloaded once the whole session is in memory
         while not self._ready:
             if self._next_volume >= self.volumes:
@@ -222,15 +271,16 @@ class SimulatedHardware:
 
     def _events(self, volume: int) -> list[int]:
         """The master events at which this unit fires the transmits of its ``volume``:
-        a unit counts its own events, so a slave that missed a trigger fires late."""
+        a unit counts its own events, so a slave that missed a trigger fires late (until
+        it is re-armed)."""
         first = volume * self.sequence.n_tx
-        return [first + i if self.unit.is_master else self.trigger.slave_event(first + i) for i in range(self.sequence.n_tx)]
+        return [first + i if self.unit.is_master else self.trigger.slave_event(first + i, self._aligned_at) for i in range(self.sequence.n_tx)]
 
     def _acquire(self, volume: int, timeout_s: float) -> Block | None:
         n_tx = self.sequence.n_tx
         first = volume * n_tx
         events = self._events(volume)
-        if not self.trigger.wait_fired(events[-1] + 1, timeout_s):
+        if not self.trigger.wait_fired(events[-1] + 1, timeout_s, self.unit.is_master):
             return None
         data = np.empty((n_tx, 256, self.sequence.n_samples), np.int16)
         for i, event in enumerate(events):

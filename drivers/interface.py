@@ -126,6 +126,31 @@ class UnitDriver(abc.ABC):
     def stop(self) -> None:
         """Stop acquiring (running or armed -> stopped); blocks already read stay valid."""
 
+    # A slave that missed a trigger fires every later transmit one event late. It is put
+    # right at a volume boundary: the master holds, the slave is re-armed aligned at the
+    # next volume, the master resumes (``acquisition.realign``).
+    @abc.abstractmethod
+    def hold(self) -> int:
+        """Master, running: fire the rest of the volume being fired, then no trigger until
+        :meth:`resume`. Returns that volume, the last one fired (-1 if none had started);
+        the same while already holding. A slave refuses (UnitStateError)."""
+
+    def rearm(self, volume: int) -> None:
+        """Slave, running, with the master holding at ``volume``'s first trigger: restart
+        its event count aligned with the master's there and acquire on from ``volume``
+        (the volumes before it that it had not acquired never arrive). A master refuses."""
+        if isinstance(volume, bool) or not isinstance(volume, int) or volume < 0:
+            raise UnitStateError(f"unit {self.name}: rearm: volume must be a non-negative integer, got {volume!r}")
+        self._rearm(volume)
+
+    @abc.abstractmethod
+    def _rearm(self, volume: int) -> None:
+        """The backend's re-arm, ``volume`` checked."""
+
+    @abc.abstractmethod
+    def resume(self) -> None:
+        """Master: fire on after :meth:`hold` (nothing happens when it is not holding)."""
+
     @abc.abstractmethod
     def status(self) -> UnitStatus:
         """State, counters and health."""

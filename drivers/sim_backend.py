@@ -45,6 +45,15 @@ class SimulatedUnit(UnitDriver):
     def stop(self) -> None:
         self.hardware.stop()
 
+    def hold(self) -> int:
+        return self.hardware.hold()
+
+    def _rearm(self, volume: int) -> None:
+        self.hardware.rearm(volume)
+
+    def resume(self) -> None:
+        self.hardware.resume()
+
     def status(self) -> UnitStatus:
         return self.hardware.status()
 

@@ -190,3 +190,40 @@ class Synchronizer:
 
     def flush(self) -> list[SyncProblem]:
         return self.assembler.flush()
+
+
+class TriggerCount:
+    """A slave's own check that it counts the master's triggers: no partner needed.
+
+    Each transmit's ``trigger_ns`` (the master's timecode of the trigger it fired on) is
+    compared with the first one seen since the unit was (re)armed: triggers come one PRI
+    apart, so event e's timecode lies ``(e - e_ref) * PRI`` after the reference event's.
+    More means triggers the unit never saw: it counts every later event that many too few
+    and fires each transmit that much late. The reference is fixed (not the previous
+    block) so that a block delivered late is judged like any other. A trigger missed
+    before the reference (the first of a run) is invisible here; the processing node's
+    pairing still names it (:class:`VolumeAssembler`).
+    """
+
+    def __init__(self, pri_ns: float):
+        self.pri_ns = pri_ns
+        self.reset()
+
+    def reset(self) -> None:
+        """The unit was (re)armed: its count starts afresh with the next trigger."""
+        self._reference: tuple[int, int] | None = None  # (event, trigger_ns)
+        self.missed = 0  # the most triggers found missed so far
+        self.misaligned_since: int | None = None  # the first volume found misaligned
+
+    def add(self, volume: int, event0: int, trigger_ns) -> tuple[int, int]:
+        """One block; returns (triggers it shows missed, of them newly found). A block is
+        misaligned when the first is > 0; a new miss when the second is."""
+        if self._reference is None:
+            self._reference = (event0, int(trigger_ns[0]))
+        ref_event, ref_ns = self._reference
+        behind = max(round((int(t) - ref_ns) / self.pri_ns) - (event0 + i - ref_event) for i, t in enumerate(trigger_ns))
+        new = max(0, behind - self.missed)
+        if behind > 0 and self.misaligned_since is None:
+            self.misaligned_since = volume
+        self.missed = max(self.missed, behind)
+        return behind, new

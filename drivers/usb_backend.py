@@ -212,6 +212,19 @@ class UsbUnit(UnitDriver):
     def stop(self) -> None:
         self._command(proto.STOP)
 
+    def hold(self) -> int:
+        self._command(proto.HOLD)
+        held = proto.decode_volume(self._query(proto.HELD_AFTER, proto.VOLUME_FORMAT.size))
+        if held == proto.NOT_HOLDING:
+            raise UnitError(f"unit {self.name}: accepted HOLD but reports no hold")
+        return held
+
+    def _rearm(self, volume: int) -> None:
+        self._command(proto.REARM, proto.encode_volume(volume))
+
+    def resume(self) -> None:
+        self._command(proto.RESUME)
+
     def status(self) -> UnitStatus:
         if self._gone:
             return UnitStatus(self.name, UnitState.DISCONNECTED, 0, 0, 0, float("nan"))

@@ -42,8 +42,14 @@ ARM = 0x02
 START = 0x03
 STOP = 0x04
 RESYNC = 0x05  # OUT: abandon the record being sent; the next transfer starts its record anew
+HOLD = 0x06  # OUT (master): no trigger after the volume being fired; HELD_AFTER says which
+REARM = 0x07  # OUT (slave), data: VOLUME_FORMAT: restart its event count aligned at that volume
+RESUME = 0x08  # OUT (master): fire on after a hold
 STATUS = 0x10  # IN: STATUS_FORMAT
 LAST_ERROR = 0x11  # IN: one byte ERROR_KINDS code, then the message (UTF-8)
+HELD_AFTER = 0x12  # IN: VOLUME_FORMAT, the volume a master holds after (-1: none started; NOT_HOLDING)
+VOLUME_FORMAT = struct.Struct("<q")
+NOT_HOLDING = -2
 MAX_CONTROL_DATA = 0xFFFF
 
 STATUS_FORMAT = struct.Struct("<BBBBIIIf")  # state, fault flags, mode, run complete, acquired, delivered, backlog, temperature C
@@ -76,6 +82,16 @@ def decode_settings(data: bytes) -> tuple[UnitSettings, SequenceSettings, ProbeS
         return (UnitSettings(**_tuples(d["unit"])), SequenceSettings(**_tuples(d["sequence"])), ProbeSettings(**_tuples(d["probe"])), int(d["volumes"]), str(d["mode"]))
     except (ValueError, KeyError, TypeError) as exc:
         raise ProtocolError(f"malformed settings: {exc}") from None
+
+
+def encode_volume(volume: int) -> bytes:
+    return VOLUME_FORMAT.pack(volume)
+
+
+def decode_volume(data: bytes) -> int:
+    if len(data) != VOLUME_FORMAT.size:
+        raise ProtocolError(f"a volume of {len(data)} bytes, expected {VOLUME_FORMAT.size}")
+    return VOLUME_FORMAT.unpack(bytes(data))[0]
 
 
 def _tuples(value):

@@ -73,6 +73,15 @@ class VirtualUnit:
                 hw.start()
             elif request == proto.STOP:
                 hw.stop()
+            elif request == proto.HOLD:
+                hw.hold()
+            elif request == proto.REARM:
+                volume = proto.decode_volume(data)
+                if volume < 0:
+                    raise proto.ProtocolError(f"unit {hw.name}: re-arm at volume {volume}")
+                hw.rearm(volume)
+            elif request == proto.RESUME:
+                hw.resume()
             elif request == proto.RESYNC:
                 self._position = (0, 0)  # the record in progress is sent again from its start
             else:
@@ -92,6 +101,9 @@ class VirtualUnit:
             return proto.encode_status(proto.StatusReport(s.state, s.faults, self.hardware.mode, s.volumes_acquired, s.blocks_delivered, s.backlog, s.temperature_c, s.run_complete))
         if request == proto.LAST_ERROR:
             return self.last_error
+        if request == proto.HELD_AFTER:
+            held = self.hardware.held_after
+            return proto.encode_volume(proto.NOT_HOLDING if held is None else held)
         raise _error(_PIPE)
 
     # ---------------------------------------------------------------- bulk IN

@@ -27,14 +27,20 @@ VOLUMES, N_TX = 6, 5  # quick.toml
 ALL = set(range(VOLUMES))
 
 
-def usb_session(tmp_path: Path, faults: str) -> Path:
-    """quick.toml with both units on the USB backend (virtual devices) and ``faults``."""
+def usb_session(tmp_path: Path, faults: str, backend: str = "usb", volumes: int = VOLUMES, extra: str = "", realtime_prf_hz: float | None = None) -> Path:
+    """quick.toml with both units on the USB backend (virtual devices; ``backend="sim"``:
+    the simulated backend), ``volumes``, a unique session name, ``faults`` and ``extra``
+    TOML tables; with ``realtime_prf_hz``, paced in real time at that PRF."""
     text = builtin_config_path("quick").read_text()
+    text = text.replace('name = "quick"', f'name = "faults-{tmp_path.name[-24:].replace(".", "-")}"').replace(f"volumes = {VOLUMES}\n", f"volumes = {volumes}\n")
+    if realtime_prf_hz is not None:
+        text = text.replace("prf_hz = 3000.0", f"prf_hz = {realtime_prf_hz}").replace('pacing = "fast"', 'pacing = "realtime"')
     for unit, serial in (("A", "UO256-0001"), ("B", "UO256-0002")):
         role = "master" if unit == "A" else "slave"
-        text = text.replace(f'[units.{unit}]\nrole = "{role}"', f'[units.{unit}]\nrole = "{role}"\nbackend = "usb"\nserial = "{serial}"\nvirtual_device = true')
-    path = tmp_path / "usb.toml"
-    path.write_text(text + "\n[faults]\n" + faults + "\n")
+        if backend == "usb":
+            text = text.replace(f'[units.{unit}]\nrole = "{role}"', f'[units.{unit}]\nrole = "{role}"\nbackend = "usb"\nserial = "{serial}"\nvirtual_device = true')
+    path = tmp_path / f"{backend}.toml"
+    path.write_text(text + "\n[faults]\n" + faults + "\n" + extra)
     return path
 
 
@@ -46,12 +52,13 @@ def env(tmp_path_factory):
     return e
 
 
-def acquire(tmp_path: Path, env: dict, faults: str) -> tuple[int, str, Path]:
+def acquire(tmp_path: Path, env: dict, faults: str, **session) -> tuple[int, str, Path]:
+    """``ulaop acquire`` of :func:`usb_session` (``session``: its options)."""
     out = tmp_path / "session.mcap"
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    p = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(usb_session(tmp_path, faults)), "--out", str(out), "--listen", endpoint], cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    p = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(usb_session(tmp_path, faults, **session)), "--out", str(out), "--listen", endpoint], cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
     return p.returncode, p.stderr, out
 
 
@@ -130,20 +137,54 @@ def test_a_corrupt_payload_is_caught_by_the_crc_and_never_recorded(tmp_path, env
     assert "block_corrupt" in o.codes("driver-B")
 
 
-def test_a_slave_missing_a_trigger_is_named_and_no_volume_mixes_events(tmp_path, env):
+def test_a_slave_missing_a_trigger_in_a_burst_marks_every_volume_it_cost(tmp_path, env):
     missed = 7  # volume 1, transmit 2: from there on the slave fires one event late
-    code, err, out = acquire(tmp_path, env, f"slave_missed_triggers = [{missed}]")
+    code, err, out = acquire(tmp_path, env, f"slave_missed_triggers = [{missed}]")  # quick.toml's 0.49 GB/s per unit: a burst
     assert code == 0, err
     o = Outcome(out)
     check_common(o)
     first_bad = missed // N_TX
     assert o.clean == set(range(first_bad))
-    # the slave's volumes 1..4 come from later events; volume 5 would need a 31st trigger
+    # a burst is not realigned: the slave's volumes 1..4 come from later events; volume 5 would need a 31st trigger
     assert set(o.rf["B"]) == ALL - {VOLUMES - 1}
+    assert "trigger_realigned" not in o.codes()
+    # the slave's own download says so, without the processing node
+    assert o.codes("driver-B").count("missed_trigger") == 1
+    b = o.status["driver-B"]
+    assert b["misaligned_blocks"] == VOLUMES - 1 - first_bad and b["burst_volumes_lost"] == VOLUMES - first_bad
+    summary = next(e for e in o.events if e["code"] == "burst_volumes_lost")
+    assert summary["node"] == "driver-B" and summary["level"] == "warning"
+    assert f"{VOLUMES - first_bad} of {VOLUMES} volumes lost to 1 missed trigger" in summary["message"]
+    assert f"misaligned {list(range(first_bad, VOLUMES - 1))}" in summary["message"] and "never acquired [5]" in summary["message"]
     assert o.status["processing"]["missed_trigger"] == VOLUMES - 1 - first_bad
-    assert o.status["processing"]["incomplete"] == 1
-    assert "missed_trigger" in o.codes("processing")
     assert f"missed_trigger {VOLUMES - 1 - first_bad}: volumes {list(range(first_bad, VOLUMES - 1))}" in o.summary()
+
+
+# quick.toml's 0.49 GB/s per unit, streamed over a 1 GB/s link
+STREAM = '\n[link]\nmode = "stream"\nbandwidth_bytes_s = 1.0e9\n'
+
+
+@pytest.mark.parametrize("backend", ["usb", "sim"])
+def test_a_slave_missing_a_trigger_in_a_stream_is_realigned_and_costs_at_most_3_volumes(tmp_path, env, backend):
+    # In real time, 4 volumes/s: the hold lands within the volume after the slave's report.
+    # (In fast pacing the master races ahead by as many volumes as the round trip lasts.)
+    volumes = 12
+    code, err, out = acquire(tmp_path, env, "slave_missed_triggers = [7]", backend=backend, volumes=volumes, extra=STREAM, realtime_prf_hz=20.0)
+    assert code == 0, err
+    o = Outcome(out)
+    check_common(o)
+    every = set(range(volumes))
+    assert set(o.rf["A"]) == every
+    lost = every - o.clean
+    assert 1 in lost and len(lost) <= 3, sorted(lost)
+    # lost from the missed trigger's volume up to where the master held; clean from there to the end
+    assert lost == set(range(1, max(lost) + 1))
+    assert o.status["processing"]["assembled"] == volumes - len(lost)
+    realigned = [e for e in o.events if e["code"] == "trigger_realigned"]
+    assert len(realigned) == 1 and realigned[0]["node"] == "acquire" and realigned[0]["level"] == "warning"
+    assert f"the gap cost {len(lost)} volume(s): {sorted(lost)}" in realigned[0]["message"]
+    assert o.status["driver-B"]["rearms"] == 1 and o.status["driver-B"]["missed_triggers"] == 1
+    assert "blocks_lost" not in o.codes("driver-B")  # the volumes the re-arm skipped are named by the realignment
 
 
 def test_a_block_late_by_several_volumes_still_pairs(tmp_path, env):

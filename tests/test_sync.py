@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from drivers.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, VolumeAssembler
+from drivers.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
 
 
 def block(volume, offset_ns=0):
@@ -102,3 +102,48 @@ def test_no_verdict_before_the_triggers_span_a_millisecond():
     assert mon.add("B", trig[:3], clock[:3]) == []  # 0.67 ms of triggers
     assert mon.fit("B") is None
     assert [p.code for p in mon.add("B", trig[3:], clock[3:])] == ["clock_drift"]
+
+
+PRI_NS, N_TX = 1e9 / 3000.0, 5
+EPOCH_NS = 1_700_000_000_000_000_000
+
+
+def slave_block(volume, missed=(), since=0):
+    """(volume, event0, trigger_ns) of a slave that counts its own events from ``since``
+    and did not see the master's triggers ``missed``: each fires one event later."""
+    times = []
+    for own in range(volume * N_TX, (volume + 1) * N_TX):
+        event = own
+        for m in sorted(missed):
+            event += since <= m <= event
+        times.append(EPOCH_NS + round(event * PRI_NS))
+    return volume, volume * N_TX, times
+
+
+def test_a_slave_finds_the_trigger_it_missed_in_its_own_timecodes():
+    count = TriggerCount(PRI_NS)
+    assert count.add(*slave_block(0, missed=(7,))) == (0, 0)
+    assert count.add(*slave_block(1, missed=(7,))) == (1, 1)  # transmit 2 of volume 1 fired at event 8
+    assert count.add(*slave_block(2, missed=(7,))) == (1, 0)  # still misaligned, nothing new
+    assert count.add(*slave_block(3, missed=(7, 18))) == (2, 1)
+    assert count.misaligned_since == 1 and count.missed == 2
+
+
+def test_a_block_delivered_late_is_judged_like_any_other():
+    count = TriggerCount(PRI_NS)
+    for v in (0, 2, 3):
+        count.add(*slave_block(v, missed=(12,)))
+    assert count.missed == 1 and count.misaligned_since == 2
+    assert count.add(*slave_block(1, missed=(12,))) == (0, 0)  # volume 1 came before the miss
+
+
+def test_after_a_rearm_the_count_starts_afresh_from_the_next_block():
+    count = TriggerCount(PRI_NS)
+    count.add(*slave_block(1, missed=(7,)))
+    count.reset()
+    assert count.misaligned_since is None
+    pause_ns = 12_345_678  # the master's hold: every later timecode is that much later
+    volume, event0, times = slave_block(4, since=20)
+    assert count.add(volume, event0, [t + pause_ns for t in times]) == (0, 0)
+    volume, event0, times = slave_block(5, since=20)
+    assert count.add(volume, event0, [t + pause_ns for t in times]) == (0, 0)

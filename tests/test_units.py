@@ -627,3 +627,108 @@ def test_a_session_longer_than_the_rendering_plays_it_in_a_loop(make_units, cfg,
         for b in got:
             assert np.array_equal(b.data, rendered.rf[name][b.volume % rendered.volumes])
     assert np.array_equal(rendered.truth(rendered.volumes + 2)[0], rendered.truth(2)[0])
+
+
+# --------------------------------------------------------------------------- realignment
+def test_a_held_master_fires_the_rest_of_its_volume_then_nothing_until_resumed(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = start_session(make_units, cfg, rendered)
+    got = [units[master].read_block(READ_TIMEOUT_S) for _ in range(2)]  # fast pacing: reading fires
+    assert units[master].hold() == 1
+    assert units[master].hold() == 1  # the same while holding
+    assert units[master].read_block(0.05) is None
+    assert not units[master].status().run_complete
+    assert [b.volume for b in read_until_none(units[slave], 0.05)] == [0, 1]  # the line is quiet for the slave too
+    units[master].resume()
+    got += read_until_none(units[master])
+    assert [b.volume for b in got] == list(range(cfg.volumes))
+    epoch = got[0].trigger_ns[0]
+    assert [t for b in got for t in b.trigger_ns] == expected_trigger_ns(epoch, range(cfg.volumes * cfg.sequence.n_tx), cfg.sequence.prf_hz)  # a fast hold takes no time
+
+
+def test_after_a_realtime_hold_the_triggers_carry_the_pause(make_units, cfg, rendered):
+    master, _ = master_slave(cfg)
+    n_tx, pri_ns = cfg.sequence.n_tx, 1e9 / cfg.sequence.prf_hz
+    units = start_session(make_units, cfg, rendered, pacing="realtime")
+    first = units[master].read_block(READ_TIMEOUT_S)
+    held_after = units[master].hold()
+    time.sleep(0.1)
+    units[master].resume()
+    resumed_ns = time.time_ns()
+    rest, delivered_ns = [], []
+    while (block := units[master].read_block(READ_TIMEOUT_S)) is not None:
+        rest.append(block)
+        delivered_ns.append(time.time_ns())
+    blocks = [first, *rest]
+    assert [b.volume for b in blocks] == list(range(cfg.volumes))
+    times = [t for b in blocks for t in b.trigger_ns]
+    boundary = (held_after + 1) * n_tx
+    gaps = np.diff(times)
+    assert np.all(np.abs(np.delete(gaps, boundary - 1) - pri_ns) <= 1)  # one PRI apart, but across the hold
+    # the pause, on the master's clock: the hold took effect at most a volume before its boundary
+    assert gaps[boundary - 1] >= 0.1e9 - n_tx * pri_ns
+    assert abs(times[boundary] - resumed_ns) < 0.05e9
+    for block, at in zip(rest, delivered_ns):
+        assert at >= block.trigger_ns[-1] - 1  # a timecode is that of a trigger already fired
+
+
+@pytest.mark.parametrize("pacing", ["fast", "realtime"])
+def test_a_slave_rearmed_while_the_master_holds_pairs_again_from_the_next_volume(make_units, cfg, rendered, pacing):
+    master, slave = master_slave(cfg)
+    n_tx = cfg.sequence.n_tx
+    units = start_session(make_units, cfg, rendered, pacing=pacing, faults=FaultSettings(slave_missed_triggers=(7,)))
+    early = [units[slave].read_block(READ_TIMEOUT_S) for _ in range(2)]
+    held_after = units[master].hold()
+    # fast: the slave's volume 1 fired through event 10, so the master holds after volume 2
+    assert held_after == 2 if pacing == "fast" else held_after >= 1
+    units[slave].rearm(held_after + 1)
+    units[master].resume()
+    blocks = read_session(units)
+    by_volume = {b.volume: b for b in blocks[master]}
+    assert list(by_volume) == list(range(cfg.volumes))
+    assert list(early[0].trigger_ns) == list(by_volume[0].trigger_ns)
+    assert list(early[1].trigger_ns) != list(by_volume[1].trigger_ns)  # the missed trigger's volume
+    after = blocks[slave]
+    assert [b.volume for b in after] == list(range(held_after + 1, cfg.volumes))
+    for block in after:
+        assert list(block.trigger_ns) == list(by_volume[block.volume].trigger_ns)
+        assert block.event0 == block.volume * n_tx
+        assert np.array_equal(block.data, rendered.rf[slave][block.volume])
+
+
+def test_rearm_is_refused_unless_the_master_holds_at_that_volume(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = start_session(make_units, cfg, rendered)
+    units[slave].read_block(READ_TIMEOUT_S)
+    with pytest.raises(UnitStateError, match=f"unit {slave}: cannot re-arm at volume 2: the master is not holding"):
+        units[slave].rearm(2)
+    held_after = units[master].hold()
+    with pytest.raises(UnitStateError, match=f"unit {slave}: cannot re-arm at volume {held_after + 2}: the master holds at event"):
+        units[slave].rearm(held_after + 2)
+    with pytest.raises(UnitStateError, match=f"unit {slave}: cannot re-arm at volume 0: it is at volume 1"):
+        units[slave].rearm(0)
+    with pytest.raises(UnitStateError, match=f"unit {slave}: rearm: volume must be a non-negative integer"):
+        units[slave].rearm(-1)
+    units[slave].rearm(held_after + 1)
+    units[master].resume()
+    assert [b.volume for b in read_until_none(units[slave])] == list(range(held_after + 1, cfg.volumes))
+
+
+def test_only_a_master_holds_and_resumes_and_only_a_slave_rearms(make_units, cfg, rendered):
+    master, slave = master_slave(cfg)
+    units = make_units(cfg, rendered)
+    configure_all(units, cfg)
+    with pytest.raises(UnitStateError, match=f"unit {master}: cannot hold in state configured"):
+        units[master].hold()
+    units[slave].arm()
+    units[master].arm()
+    units[slave].start()
+    units[master].start()
+    with pytest.raises(UnitStateError, match=f"unit {slave}: cannot hold: only the master does"):
+        units[slave].hold()
+    with pytest.raises(UnitStateError, match=f"unit {slave}: cannot resume: only the master does"):
+        units[slave].resume()
+    with pytest.raises(UnitStateError, match=f"unit {master}: cannot rearm: only a slave does"):
+        units[master].rearm(1)
+    units[master].resume()  # not holding: nothing happens
+    assert [b.volume for b in read_until_none(units[master])] == list(range(cfg.volumes))

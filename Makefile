@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench stress clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Not part of test: the zenoh-session tests ten times in a row in a fresh clone (.ci/stress).
+stress:
+	.ci/stress
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m slow tests/bench

@@ -9,6 +9,7 @@ import numpy as np
 from acquisition.cli import main
 from acquisition.config import builtin_config_path, load_config
 from recordings.frame import decode
+from tests.nodes import free_endpoint, session_config
 
 
 def test_simulate_writes_config_and_one_frame_per_unit_and_volume(tmp_path, monkeypatch):
@@ -44,10 +45,12 @@ def test_simulate_rejects_a_bad_config_with_exit_2(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_demo_runs_a_session_and_writes_its_report(tmp_path, monkeypatch, capsys):
+def test_demo_runs_a_session_and_writes_its_report(tmp_path, monkeypatch, capsys, session):
     monkeypatch.setenv("ULAOP_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--config", str(builtin_config_path("quick"))]) == 0
+    # demo takes no endpoints: its session's own [network] keeps it off the loopback hub
+    config = session_config(tmp_path, session, extra=f'\n[network]\nlisten = ["{free_endpoint()}"]\n')
+    assert main(["demo", "--out", str(out), "--config", str(config)]) == 0
     report = (out / "report" / "index.md").read_text()
     assert "6 volumes paired" in report and "0 frames lost" in report
     assert (out / "session.mcap").stat().st_size > 1_000_000

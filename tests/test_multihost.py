@@ -9,24 +9,20 @@ as the sync cable joins two real units.) Skipped where namespaces cannot be made
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
-from pathlib import Path
 
 import pytest
 
-from acquisition.config import builtin_config_path, load_config
-from acquisition.network import open_session
+from acquisition.config import load_config
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames
+from tests.nodes import SessionWatch, session_config, ulaop
 
-REPO = Path(__file__).resolve().parents[1]
 HOSTS = {"recorder": 11, "processing": 12, "driver-A": 13, "driver-B": 14}
-PORT = 7447
+PORT = 17447  # on each namespace's own address: the hosts are the test's, not the loopback hub's
 
 
 def _ip(*args: str, ns: str | None = None) -> None:
@@ -67,31 +63,23 @@ def lab():
         subprocess.run(["ip", "link", "del", bridge], capture_output=True)
 
 
-def test_drivers_processing_and_recorder_on_four_hosts(tmp_path, lab):
-    env = {**os.environ, "ULAOP_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(REPO)}
-    cfg_path = builtin_config_path("quick")
+def test_drivers_processing_and_recorder_on_four_hosts(tmp_path, lab, env, session):
+    cfg_path = session_config(tmp_path, session)
     cfg = load_config(cfg_path)
     out = tmp_path / "multihost.mcap"
     ep = {name: f"tcp/{addr}:{PORT}" for name, (_, addr) in lab.items()}
     sync = tmp_path / "trigger.sync"
 
-    def node(host: str, *args: str) -> subprocess.Popen:
-        ns = lab[host][0]
+    def node(host: str, *args: str):
         connect = [] if host == "recorder" else ["--connect", ep["recorder"]]
-        return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "acquisition.cli", *args, "--listen", ep[host], *connect], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        return ulaop(*args, "--listen", ep[host], *connect, env=env, prefix=("ip", "netns", "exec", lab[host][0]))
 
     subprocess.run([sys.executable, "-m", "acquisition.cli", "simulate", str(cfg_path), "--out", str(tmp_path / "warm")], env=env, check=True, capture_output=True)  # render once, outside
     recorder = node("recorder", "record", "--session", cfg.name, "--out", str(out))
     processing = node("processing", "process", "--config", str(cfg_path))
     # as acquire does: the drivers start once the consumers are up (their liveliness tokens)
-    with open_session(["tcp/10.77.0.1:0"], [ep["recorder"]]) as z:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in z.liveliness().get(topics.alive(cfg.name, "*"), timeout=1.0) if r.ok is not None}
-            if {"recorder", "processing"} <= alive:
-                break
-            time.sleep(0.1)
-        assert {"recorder", "processing"} <= alive, alive
+    with SessionWatch(ep["recorder"], cfg.name, listen="tcp/10.77.0.1:0") as watch:
+        watch.wait_alive({"recorder", "processing"})
     drivers = [node(f"driver-{u}", "driver", str(cfg_path), "--unit", u, "--sync", str(sync)) for u in ("B", "A")]  # the slave first
     try:
         for d in drivers:
@@ -112,5 +100,5 @@ def test_drivers_processing_and_recorder_on_four_hosts(tmp_path, lab):
     for u in ("A", "B"):
         assert info.topics[topics.rf(cfg.name, u)].messages == cfg.volumes
     status = [frame.decode(m.data).header for m in iter_frames(out) if m.topic == topics.status(cfg.name, "processing")]
-    assert status[-1]["counters"]["assembled"] == cfg.volumes  # the halves met on the processing host
+    assert status[-1]["counters"].get("assembled") == cfg.volumes, (status[-1], p_out, p_err)  # the halves met on the processing host
     assert f"of {cfg.volumes} volumes processed" in p_out

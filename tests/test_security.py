@@ -11,7 +11,6 @@ from __future__ import annotations
 import shutil
 import socket
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -20,7 +19,7 @@ from acquisition.config import ConfigError, NetworkSettings, builtin_config_path
 from acquisition.network import open_session
 from recordings import topics
 from recordings.mcap_io import inspect
-from tests.test_streaming import env, slow_config, ulaop  # noqa: F401  (env is a fixture)
+from tests.nodes import slow_config, ulaop, wait_until
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test's certificates")
 
@@ -45,39 +44,35 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_listening(port: int, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise AssertionError(f"nothing listens on port {port}")
+def listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 class Observer:
     """A zenoh peer that tries to subscribe to the session and to query its config."""
 
-    def __init__(self, endpoint: str, security: NetworkSettings):
+    def __init__(self, endpoint: str, security: NetworkSettings, session: str):
         self.rf = 0
+        self.name = session
         self.session = open_session((), [endpoint], security)
-        self.sub = self.session.declare_subscriber(topics.rf("quick", "*"), self._on_rf)
+        self.sub = self.session.declare_subscriber(topics.rf(session, "*"), self._on_rf)
 
     def _on_rf(self, sample) -> None:
         self.rf += 1
 
     def config_answers(self) -> int:
-        return sum(1 for r in self.session.get(topics.config("quick"), timeout=2.0) if r.ok is not None)
+        return sum(1 for r in self.session.get(topics.config(self.name), timeout=2.0) if r.ok is not None)
 
     def close(self) -> None:
         self.sub.undeclare()
         self.session.close()
 
 
-def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  # noqa: F811
+def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env, session):
     pki = make_pki(tmp_path)
     port = free_port()
-    cfg_path = slow_config(tmp_path, prf_hz=20.0, volumes=12)  # 3 s of acquisition to observe
+    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=12)  # 3 s of acquisition to observe
     cfg_path.write_text(
         cfg_path.read_text()
         + f'\n[network]\nlisten = ["tls/127.0.0.1:{port}"]\nuser = "lab"\npassword_file = "{tmp_path / "lab.password"}"\n'
@@ -88,21 +83,17 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  #
     acq = ulaop("acquire", str(cfg_path), "--out", str(tmp_path / "secure.mcap"), env=env)
     observers = {}
     try:
-        wait_listening(port, 60)
+        wait_until(lambda: listening(port), 60, f"acquire to listen on port {port}")
         tls = f"tls/127.0.0.1:{port}"
         observers = {
-            "lab": Observer(tls, lab),
-            "no credentials": Observer(tls, NetworkSettings(tls_ca=pki["tls_ca"], tls_certificate=pki["tls_certificate"], tls_private_key=pki["tls_private_key"])),
-            "wrong password": Observer(tls, NetworkSettings(**{**pki, "user": "lab", "password_file": str(tmp_path / "wrong.password")})),
-            "plain tcp": Observer(f"tcp/127.0.0.1:{port}", NetworkSettings()),
+            "lab": Observer(tls, lab, session),
+            "no credentials": Observer(tls, NetworkSettings(tls_ca=pki["tls_ca"], tls_certificate=pki["tls_certificate"], tls_private_key=pki["tls_private_key"]), session),
+            "wrong password": Observer(tls, NetworkSettings(**{**pki, "user": "lab", "password_file": str(tmp_path / "wrong.password")}), session),
+            "plain tcp": Observer(f"tcp/127.0.0.1:{port}", NetworkSettings(), session),
         }
-        answers = {}
-        deadline = time.monotonic() + 120
-        while acq.poll() is None and time.monotonic() < deadline:
-            if "config" not in answers and observers["lab"].rf:
-                answers = {name: o.config_answers() for name, o in observers.items()}
-                answers["config"] = True
-            time.sleep(0.1)
+        # while the session runs: the lab's peer gets channel data, then everyone asks for the config
+        wait_until(lambda: observers["lab"].rf or acq.poll() is not None, 120, "channel data at the lab's observer")
+        answers = {name: o.config_answers() for name, o in observers.items()}
         stdout, stderr = acq.communicate(timeout=300)
         assert acq.returncode == 0, stderr
         assert observers["lab"].rf > 0 and answers["lab"] >= 1
@@ -117,7 +108,7 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env):  #
     info = inspect(tmp_path / "secure.mcap")
     assert not info.cut and info.lost == 0
     for unit in ("A", "B"):  # every block of the session, through TLS and authentication
-        rf = info.topics[topics.rf("quick", unit)]
+        rf = info.topics[topics.rf(session, unit)]
         assert rf.messages == 12 and rf.lost == 0
 
 

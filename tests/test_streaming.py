@@ -4,51 +4,21 @@ kills, and bad input on the wire and on disk (issue 3)."""
 from __future__ import annotations
 
 import os
+import re
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from acquisition.config import builtin_config_path, load_config
+from acquisition.config import load_config
 from acquisition.pipeline import processing_grid
 from acquisition.simulation import render
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair
-
-REPO = Path(__file__).resolve().parents[1]
-QUICK = builtin_config_path("quick")
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def ulaop(*args: str, env: dict, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "acquisition.cli", *args], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-@pytest.fixture
-def env(tmp_path):
-    e = dict(os.environ)
-    e["ULAOP_CACHE"] = str(tmp_path / "cache")
-    e["PYTHONPATH"] = str(REPO)
-    return e
-
-
-def slow_config(tmp_path: Path, prf_hz: float = 20.0, volumes: int = 12) -> Path:
-    """quick.toml at a low PRF in real time: a session that lasts seconds, to act in."""
-    text = QUICK.read_text().replace("prf_hz = 3000.0", f"prf_hz = {prf_hz}").replace('pacing = "fast"', 'pacing = "realtime"')
-    text = text.replace("volumes = 6", f"volumes = {volumes}")
-    path = tmp_path / "slow.toml"
-    path.write_text(text)
-    return path
+from tests.nodes import SessionWatch, free_endpoint, session_config, slow_config, ulaop, wait_until
 
 
 def frames_by_topic(path: Path) -> dict[str, list[bytes]]:
@@ -59,55 +29,63 @@ def frames_by_topic(path: Path) -> dict[str, list[bytes]]:
     return out
 
 
-def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env):
+def acquire(tmp_path: Path, session: str, env: dict, name: str = "s.mcap") -> Path:
+    """A whole quick session under ``session``'s name, recorded to ``tmp_path / name``."""
+    out = tmp_path / name
+    p = ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(out), "--listen", free_endpoint(), env=env)
+    assert p.wait(timeout=180) == 0, p.stderr
+    return out
+
+
+def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env, session, monkeypatch):
     out = tmp_path / "s.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(out), "--listen", free_endpoint(), env=env)
+    config = session_config(tmp_path, session)
+    p = ulaop("acquire", str(config), "--out", str(out), "--listen", free_endpoint(), env=env)
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr
-    cfg = load_config(QUICK)
+    cfg = load_config(config)
     info = inspect(out)
     assert not info.cut
     by_topic = info.topics
     for u in "AB":
-        t = by_topic[topics.rf("quick", u)]
+        t = by_topic[topics.rf(session, u)]
         assert t.messages == cfg.volumes and t.lost == 0 and t.bad_frames == 0
-    assert by_topic[topics.config("quick")].messages == 1
-    assert by_topic[topics.truth("quick")].messages == cfg.volumes
+    assert by_topic[topics.config(session)].messages == 1
+    assert by_topic[topics.truth(session)].messages == cfg.volumes
     assert read_metadata(out)["config"] == cfg.to_dict()
 
-    os.environ["ULAOP_CACHE"] = env["ULAOP_CACHE"]  # the same cache the drivers used
+    monkeypatch.setenv("ULAOP_CACHE", env["ULAOP_CACHE"])  # the same cache the drivers used
     rendered = render(cfg)
     frames = frames_by_topic(out)
     for u in "AB":
-        for k, data in enumerate(frames[topics.rf("quick", u)]):
+        for k, data in enumerate(frames[topics.rf(session, u)]):
             f = frame.decode(data)
             assert f.header["volume"] == k and f.header["seq"] == k
             assert np.array_equal(f.payload, rendered.rf[u][k])  # the unit's data, bit for bit
-    a = [frame.decode(d).header["trigger_ns"] for d in frames[topics.rf("quick", "A")]]
-    b = [frame.decode(d).header["trigger_ns"] for d in frames[topics.rf("quick", "B")]]
+    a = [frame.decode(d).header["trigger_ns"] for d in frames[topics.rf(session, "A")]]
+    b = [frame.decode(d).header["trigger_ns"] for d in frames[topics.rf(session, "B")]]
     assert a == b
 
 
-def test_replay_into_a_fresh_recorder_gives_identical_frames(tmp_path, env):
-    first = tmp_path / "first.mcap"
-    ep = free_endpoint()
-    p = ulaop("acquire", str(QUICK), "--out", str(first), "--listen", ep, env=env)
-    assert p.wait(timeout=180) == 0, p.stderr.read()
+def test_replay_into_a_fresh_recorder_gives_identical_frames(tmp_path, env, session):
+    first = acquire(tmp_path, session, env, "first.mcap")
 
     second = tmp_path / "second.mcap"
     ep2 = free_endpoint()
-    rec = ulaop("record", "--session", "quick", "--out", str(second), "--listen", ep2, env=env)
-    time.sleep(2.0)
-    rep = ulaop("replay", str(first), "--max", "--connect", ep2, env=env)
-    assert rep.wait(timeout=120) == 0, rep.stderr.read()
-    time.sleep(2.0)
-    rec.send_signal(signal.SIGINT)
-    assert rec.wait(timeout=60) == 0, rec.stderr.read()
+    rec = ulaop("record", "--session", session, "--out", str(second), "--listen", ep2, env=env)
+    with SessionWatch(ep2, session) as watch:
+        watch.wait_alive({"recorder"})
+        rep = ulaop("replay", str(first), "--max", "--connect", ep2, env=env)
+        stdout, stderr = rep.communicate(timeout=120)
+        assert rep.returncode == 0, stderr
+        sent = int(re.search(r"(\d+) frames replayed", stdout).group(1))
+        wait_until(lambda: watch.counter("recorder", "frames") >= sent and watch.counter("recorder", "backlog_frames") == 0, 60, f"the recorder to write the {sent} frames replayed")
+    assert rec.stop() == 0, rec.stderr
 
     a, b = frames_by_topic(first), frames_by_topic(second)
     for topic, frames in a.items():
         assert b[topic] == frames, topic  # same bytes, same order, per topic
-    assert set(b) - set(a) == {topics.status("quick", "replay")}
+    assert set(b) - set(a) == {topics.status(session, "replay")}
 
 
 def test_replay_keeps_the_recorded_timing(tmp_path, env):
@@ -128,17 +106,16 @@ def test_replay_keeps_the_recorded_timing(tmp_path, env):
     assert seen == pytest.approx([0.0, 0.25, 0.75])
 
 
-def test_recorder_killed_mid_session_leaves_a_readable_prefix_and_repair_mends_it(tmp_path, env):
-    cfg_path = slow_config(tmp_path, prf_hz=30.0, volumes=12)
+def test_recorder_killed_mid_session_leaves_a_readable_prefix_and_repair_mends_it(tmp_path, env, session):
+    cfg_path = slow_config(tmp_path, session, prf_hz=30.0, volumes=12)
     out = tmp_path / "cut.mcap"
     ep = free_endpoint()
-    rec = ulaop("record", "--session", "quick", "--out", str(out), "--listen", ep, env=env)
-    time.sleep(1.5)
+    rec = ulaop("record", "--session", session, "--out", str(out), "--listen", ep, env=env)
+    with SessionWatch(ep, session) as watch:
+        watch.wait_alive({"recorder"})
     sync = tmp_path / "sync"
     drivers = [ulaop("driver", str(cfg_path), "--unit", u, "--sync", str(sync), "--connect", ep, env=env) for u in "BA"]
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 6_000_000):
-        time.sleep(0.05)
+    wait_until(lambda: out.exists() and out.stat().st_size >= 6_000_000, 60, f"{out} to grow past 6 MB")
     rec.send_signal(signal.SIGKILL)
     rec.wait(timeout=10)
     for d in drivers:
@@ -166,20 +143,20 @@ def test_recorder_killed_mid_session_leaves_a_readable_prefix_and_repair_mends_i
     assert rep.wait(timeout=60) == 0 and not is_cut(tmp_path / "cli-fixed.mcap")
 
 
-def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(tmp_path, env):
-    cfg_path = slow_config(tmp_path, prf_hz=20.0, volumes=24)
+def pid_of(pattern: str) -> int | None:
+    r = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
+    return int(r.stdout.split()[0]) if r.stdout.strip() else None
+
+
+def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(tmp_path, env, session):
+    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=24)
     out = tmp_path / "lost.mcap"
     ep = free_endpoint()
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", ep, env=env)
-    # wait until unit B's driver runs, then kill it as a crash would
-    pid = None
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and pid is None:
-        r = subprocess.run(["pgrep", "-f", f"acquisition.cli driver {cfg_path} --unit B"], capture_output=True, text=True)
-        pid = int(r.stdout.split()[0]) if r.stdout.strip() else None
-        time.sleep(0.1)
-    assert pid is not None
-    time.sleep(2.0)
+    # wait until unit B's driver streams, then kill it as a crash would
+    pid = wait_until(lambda: pid_of(f"acquisition.cli driver {cfg_path} --unit B"), 120, "unit B's driver process", interval_s=0.1)
+    with SessionWatch(ep, session) as watch:
+        wait_until(lambda: watch.counter("driver-B", "blocks") >= 2, 60, "unit B's driver to send its first blocks")
     t_kill = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
@@ -187,33 +164,36 @@ def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(t
     assert "unit_lost" in stderr and "driver-B" in stderr
     info = inspect(out)
     assert not info.cut  # closed properly despite the loss
-    events = [frame.decode(d).header for d in frames_by_topic(out).get(topics.event("quick"), [])]
+    events = [frame.decode(d).header for d in frames_by_topic(out).get(topics.event(session), [])]
     lost = [e for e in events if e["code"] == "unit_lost"]
     assert lost and lost[0]["level"] == "error"
     assert (lost[0]["stamp_ns"] / 1e9) - (time.time() - (time.monotonic() - t_kill)) < 2.0  # within 2 s of the kill
 
 
-def test_a_corrupt_frame_on_the_wire_is_counted_reported_and_skipped(tmp_path, env):
-    from acquisition.network import open_session
+def matched(publisher) -> bool:
+    status = publisher.matching_status
+    return bool(getattr(status, "matching", status))
 
+
+def test_a_corrupt_frame_on_the_wire_is_counted_reported_and_skipped(tmp_path, env, session):
     out = tmp_path / "bad.mcap"
     ep = free_endpoint()
-    rec = ulaop("record", "--session", "quick", "--out", str(out), "--listen", ep, env=env)
-    time.sleep(1.5)
-    good = frame.encode({"kind": "event", "session": "quick", "seq": 0, "stamp_ns": time.time_ns(), "level": "info", "code": "t", "message": "ok"})
-    payload_frame = bytearray(frame.encode({"kind": "loc", "session": "quick", "seq": 0, "stamp_ns": time.time_ns(), "volume": 0}, np.ones((4, 7), np.float32)))
+    rec = ulaop("record", "--session", session, "--out", str(out), "--listen", ep, env=env)
+    good = frame.encode({"kind": "event", "session": session, "seq": 0, "stamp_ns": time.time_ns(), "level": "info", "code": "t", "message": "ok"})
+    payload_frame = bytearray(frame.encode({"kind": "loc", "session": session, "seq": 0, "stamp_ns": time.time_ns(), "volume": 0}, np.ones((4, 7), np.float32)))
     payload_frame[-1] ^= 0xFF  # CRC no longer matches
-    with open_session((), [ep]) as z:
-        time.sleep(1.0)
-        z.put(topics.loc("quick"), bytes(payload_frame))
-        z.put(topics.loc("quick"), b"garbage, not a frame")
-        z.put(topics.event("quick"), good)
-        time.sleep(1.5)
-    rec.send_signal(signal.SIGINT)
-    assert rec.wait(timeout=60) == 0
+    with SessionWatch(ep, session) as watch:
+        loc, event = watch.z.declare_publisher(topics.loc(session)), watch.z.declare_publisher(topics.event(session))
+        wait_until(lambda: matched(loc) and matched(event), 60, "the recorder's subscription to reach this peer")
+        loc.put(bytes(payload_frame))
+        loc.put(b"garbage, not a frame")
+        event.put(good)
+        # the good event and the recorder's own two bad_frame events
+        wait_until(lambda: watch.counter("recorder", "frames") >= 3, 60, "the recorder to take in the three frames")
+    assert rec.stop() == 0, rec.stderr
     got = frames_by_topic(out)
-    assert topics.loc("quick") not in got  # both bad frames skipped
-    events = [frame.decode(d).header for d in got[topics.event("quick")]]
+    assert topics.loc(session) not in got  # both bad frames skipped
+    events = [frame.decode(d).header for d in got[topics.event(session)]]
     assert [e["code"] for e in events].count("bad_frame") == 2  # the recorder said so, and kept running
     assert any(e["code"] == "t" for e in events)
 
@@ -226,29 +206,27 @@ def test_a_bad_recording_is_a_one_line_error_with_exit_2(tmp_path, env, verb, co
         bad.write_bytes(b"\x89MCAP0\r\n\x01\x00")
     else:
         bad.write_bytes(content)
-    args = {"info": [], "replay": ["--max"], "export": ["--format", "h5", str(tmp_path / "x.h5")]}[verb]
+    args = {"info": [], "replay": ["--max", "--listen", free_endpoint()], "export": ["--format", "h5", str(tmp_path / "x.h5")]}[verb]
     p = ulaop(verb, str(bad), *args, env=env)
     _, stderr = p.communicate(timeout=60)
     lines = stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:") and str(bad) in lines[0]
 
 
-def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path, env):
+def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path, env, session):
     pyuff = pytest.importorskip("pyuff_ustb")
-    out = tmp_path / "e.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(out), "--listen", free_endpoint(), env=env)
-    assert p.wait(timeout=180) == 0, p.stderr.read()
+    out = acquire(tmp_path, session, env, "e.mcap")
     h5 = tmp_path / "e.h5"
     e = ulaop("export", str(out), "--format", "h5", str(h5), env=env)
-    assert e.wait(timeout=120) == 0, e.stderr.read()
+    assert e.wait(timeout=120) == 0, e.stderr
 
-    cfg = load_config(QUICK)
+    cfg = load_config(session_config(tmp_path, session))
     channel_data = pyuff.Uff(str(h5)).read("channel_data")
     data = np.asarray(channel_data.data)  # time x channel x wave x frame (USTB)
     column = {g: k for k, g in enumerate(cfg.probe.elements)}
     frames = frames_by_topic(out)
     for u in cfg.units:
-        for k, raw in enumerate(frames[topics.rf("quick", u.name)]):
+        for k, raw in enumerate(frames[topics.rf(session, u.name)]):
             rf = frame.decode(raw).payload  # [n_tx, 256, n_samples]
             for c in (0, 17, 255):
                 e_idx = column[u.elements[c]]
@@ -257,37 +235,33 @@ def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path
     assert float(np.asarray(channel_data.initial_time)) == pytest.approx(cfg.sequence.t0_s)
 
 
-def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env):
-    cfg_path = slow_config(tmp_path, prf_hz=20.0, volumes=80)  # 20 s: the Ctrl-C lands mid-session even on a loaded machine
+def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env, session):
+    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=80)  # 20 s: the Ctrl-C lands mid-session even on a loaded machine
     out = tmp_path / "interrupted.mcap"
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", free_endpoint(), env=env)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 1_000_000):
-        time.sleep(0.1)
+    wait_until(lambda: out.exists() and out.stat().st_size > 1_000_000, 120, f"{out} to grow past 1 MB", interval_s=0.1)
     p.send_signal(signal.SIGINT)  # what Ctrl-C at the terminal sends
     _, stderr = p.communicate(timeout=120)
     assert p.returncode == 1 and "interrupted" in stderr
     info = inspect(out)
     assert not info.cut
-    rf = info.topics[topics.rf("quick", "A")]
+    rf = info.topics[topics.rf(session, "A")]
     assert 0 < rf.messages < 80 and rf.lost == 0
 
 
-def test_process_from_a_recording_adds_a_beamformed_volume_per_volume(tmp_path, env):
-    src, dst = tmp_path / "in.mcap", tmp_path / "out.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(src), "--listen", free_endpoint(), env=env)
-    assert p.wait(timeout=180) == 0, p.stderr.read()
+def test_process_from_a_recording_adds_a_beamformed_volume_per_volume(tmp_path, env, session):
+    src, dst = acquire(tmp_path, session, env, "in.mcap"), tmp_path / "out.mcap"
     q = ulaop("process", "--from", str(src), "--out", str(dst), "--iq", env=env)
-    assert q.wait(timeout=300) == 0, q.stderr.read()
+    assert q.wait(timeout=300) == 0, q.stderr
 
-    cfg = load_config(QUICK)
+    cfg = load_config(session_config(tmp_path, session))
     before, after = frames_by_topic(src), frames_by_topic(dst)
-    results = {topics.volume("quick", "bmode"), topics.volume("quick", "iq"), topics.motion("quick"), topics.loc("quick")}
+    results = {topics.volume(session, "bmode"), topics.volume(session, "iq"), topics.motion(session), topics.loc(session)}
     for topic, frames in before.items():
         if topic not in results:  # the live node's results are replaced, everything else copied verbatim
             assert after[topic] == frames
-    bmode = [frame.decode(d) for d in after[topics.volume("quick", "bmode")]]
-    iq = [frame.decode(d) for d in after[topics.volume("quick", "iq")]]
+    bmode = [frame.decode(d) for d in after[topics.volume(session, "bmode")]]
+    iq = [frame.decode(d) for d in after[topics.volume(session, "iq")]]
     assert [f.header["volume"] for f in bmode] == list(range(cfg.volumes)) == [f.header["volume"] for f in iq]
     f = bmode[0]
     assert f.payload.dtype == np.float32 and f.payload.shape == processing_grid(cfg).shape and iq[0].payload.dtype == np.complex64
@@ -298,19 +272,20 @@ def test_process_from_a_recording_adds_a_beamformed_volume_per_volume(tmp_path, 
     assert "/viz/mip/xz" in {m.topic for m in iter_frames(dst)}
 
 
-def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_path, env):
+def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_path, env, session):
     out = tmp_path / "s.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(out), "--listen", free_endpoint(), env=env)
+    config = session_config(tmp_path, session)
+    p = ulaop("acquire", str(config), "--out", str(out), "--listen", free_endpoint(), env=env)
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr
-    cfg = load_config(QUICK)
+    cfg = load_config(config)
     frames = frames_by_topic(out)
-    status = [frame.decode(d).header for d in frames[topics.status("quick", "processing")]]
+    status = [frame.decode(d).header for d in frames[topics.status(session, "processing")]]
     final = status[-1]["counters"]
     # every volume was assembled, and either processed or skipped (never waited for)
     assert final["assembled"] == cfg.volumes == final["processed"] + final.get("skipped", 0)
-    bmode = [frame.decode(d) for d in frames[topics.volume("quick", "bmode")]]
-    motion = [frame.decode(d).header for d in frames[topics.motion("quick")]]
+    bmode = [frame.decode(d) for d in frames[topics.volume(session, "bmode")]]
+    motion = [frame.decode(d).header for d in frames[topics.motion(session)]]
     assert len(bmode) == final["processed"] == len(motion) > 0
     assert [f.header["volume"] for f in bmode] == [m["volume"] for m in motion]
     assert bmode[0].payload.shape == processing_grid(cfg).shape
@@ -322,15 +297,14 @@ def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_pat
     assert "live" in stdout and "skipped" in stdout
 
 
-def test_processing_node_on_a_replayed_session_gets_its_config_from_the_session(tmp_path, env):
-    rec = tmp_path / "s.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(rec), "--listen", free_endpoint(), env=env)
-    assert p.wait(timeout=180) == 0, p.stderr.read()
+def test_processing_node_on_a_replayed_session_gets_its_config_from_the_session(tmp_path, env, session):
+    rec = acquire(tmp_path, session, env)
     ep = free_endpoint()
-    node = ulaop("process", "--session", "quick", "--listen", ep, env=env)
-    rep = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
-    assert rep.wait(timeout=120) == 0, rep.stderr.read()
-    time.sleep(5.0)
+    node = ulaop("process", "--session", session, "--listen", ep, env=env)
+    with SessionWatch(ep, session) as watch:
+        rep = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
+        assert rep.wait(timeout=120) == 0, rep.stderr
+        wait_until(lambda: watch.counter("processing", "assembled") >= 6, 60, "the processing node to pair all 6 volumes")
     node.send_signal(signal.SIGINT)
     stdout, stderr = node.communicate(timeout=120)
     assert node.returncode == 0, stderr

@@ -17,16 +17,16 @@ from websockets.sync import client as websockets_sync
 
 from recordings.mcap_io import iter_frames
 from recordings.viz import LOG, MIP_XY, POSE, VIZ_TOPICS
-from tests.test_streaming import QUICK, env, free_endpoint, ulaop  # noqa: F401  (env is a fixture)
+from tests.nodes import free_endpoint, session_config, ulaop
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 speaks (the successor of foxglove.websocket.v1)
 MESSAGE_DATA = 0x01  # server -> client binary opcode: u32 subscription id, u64 log time, payload
 
 
-def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env):  # noqa: F811
+def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env, session):
     rec = tmp_path / "s.mcap"
-    p = ulaop("acquire", str(QUICK), "--out", str(rec), "--listen", free_endpoint(), env=env)
-    assert p.wait(timeout=180) == 0, p.stderr.read()
+    p = ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(rec), "--listen", free_endpoint(), env=env)
+    assert p.wait(timeout=180) == 0, p.stderr
     recorded: dict[str, list[bytes]] = {}
     for m in iter_frames(rec):
         if m.topic in (MIP_XY, POSE, LOG):
@@ -34,10 +34,9 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
     assert recorded.get(MIP_XY) and recorded.get(POSE)
 
     ep = free_endpoint()
-    view = ulaop("view", "--session", "quick", "--port", "0", "--listen", ep, env=env)
+    view = ulaop("view", "--session", session, "--port", "0", "--listen", ep, env=env)
     try:
-        line = view.stdout.readline()
-        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        port = int(view.wait_for_line(r"ws://127\.0\.0\.1:(\d+)", 60).group(1))
         with websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=30) as ws:
             assert ws.subprotocol == SUBPROTOCOL
             channels = {}
@@ -50,10 +49,19 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
             assert channels[MIP_XY]["schemaName"] == "foxglove.RawImage" and channels[MIP_XY]["encoding"] == "protobuf"
             wanted = {1: MIP_XY, 2: POSE, 3: LOG}
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": k, "channelId": channels[t]["id"]} for k, t in wanted.items()]}))
-            time.sleep(1.0)  # the subscription reaches the server before the replay starts
+            # The server takes a client's requests in order and answers this one (it has no
+            # parameters capability) with a status: once that is back, so is the subscription.
+            ws.send(json.dumps({"op": "getParameters", "parameterNames": [], "id": "after-subscribe"}))
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                msg = ws.recv(timeout=30)
+                if isinstance(msg, str) and json.loads(msg)["op"] == "status":
+                    break
+            else:
+                raise AssertionError("the view server did not answer the request sent after the subscription")
 
             replay = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
-            assert replay.wait(timeout=120) == 0, replay.stderr.read()
+            assert replay.wait(timeout=120) == 0, replay.stderr
             got: dict[str, list[bytes]] = {}
             want = sum(len(recorded.get(t, [])) for t in wanted.values())
             deadline = time.monotonic() + 30
@@ -78,8 +86,8 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
     assert view.returncode == 0
 
 
-def test_acquire_with_view_serves_the_session_and_ends_cleanly(tmp_path, env):  # noqa: F811
-    p = ulaop("acquire", str(QUICK), "--out", str(tmp_path / "v.mcap"), "--view", "0", "--listen", free_endpoint(), env=env)
+def test_acquire_with_view_serves_the_session_and_ends_cleanly(tmp_path, env, session):
+    p = ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(tmp_path / "v.mcap"), "--view", "0", "--listen", free_endpoint(), env=env)
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr
-    assert "view of session 'quick': ws://127.0.0.1:" in stdout
+    assert f"view of session {session!r}: ws://127.0.0.1:" in stdout

@@ -15,20 +15,18 @@ import time
 import traceback
 from pathlib import Path
 
-from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, load_config, load_network
+from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, expected_recording_bytes, load_config, load_network
+from acquisition.errors import RunFailure, UsageError
 from acquisition.network import NetworkError
 from recordings.mcap_io import RecordingError
 from drivers.interface import UnitError
 from recordings.frame import FrameError
+from recordings.storage import DiskSpaceError, check_fits, free_bytes
 
 BAD_INPUT, RUNTIME_FAILURE = 2, 1
 
 
 CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
-
-
-class UsageError(ValueError):
-    """Bad command-line input that argparse cannot see (e.g. an existing output)."""
 
 
 def _si(value: float, unit: str) -> str:
@@ -55,6 +53,10 @@ def cmd_validate(args) -> int:
     for u in cfg.units:
         where = f", serial {u.serial}" + (" (virtual device)" if u.virtual_device else "") if u.backend == "usb" else ""
         print(f"  unit {u.name}                    {u.role}, backend {u.backend}{where}, {len(u.elements)} channels")
+    expected = expected_recording_bytes(cfg)
+    print(f"  expected recording        {_si(expected, 'B')} ({_si(fig['session_bytes'], 'B')} channel data, the rest framing, small topics{' and processing results' if cfg.processing.enabled else ''}; uncompressed)")
+    print(f"  free space                {_si(free_bytes(args.out), 'B')} at {args.out}")
+    check_fits(args.out, expected)
     return 0
 
 
@@ -80,9 +82,12 @@ def cmd_demo(args) -> int:
 
 def _until_signalled() -> threading.Event:
     """An event set by SIGINT or SIGTERM: nodes stop cleanly instead of dying mid-write."""
+    from acquisition.parent_watch import tie_to_parent
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    tie_to_parent(stop)  # a node started by acquire ends with it
     return stop
 
 
@@ -91,7 +96,7 @@ def cmd_driver(args) -> int:
 
     cfg = load_config(args.config)
     stop = _until_signalled()
-    return run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop, _security(args, cfg))
+    return run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop, _security(args, cfg), args.run_id)
 
 
 def cmd_record(args) -> int:
@@ -103,12 +108,14 @@ def cmd_record(args) -> int:
         raise UsageError(f"{out}: exists (use --force to overwrite)")
     stop = _until_signalled()
     with open_session(args.listen, args.connect, _security(args)) as z:
-        rec = Recorder(z, args.session, out, args.compression)
+        rec = Recorder(z, args.session, out, args.compression, run=args.run_id, flush_interval_s=args.flush_interval)
         try:
-            while not stop.wait(0.2):
+            while not stop.wait(0.2) and not rec.failed.is_set():
                 pass
         finally:
             rec.stop()
+    if rec.node.failure is not None:
+        raise rec.node.failure
     print(f"{out}: {sum(rec.counts().values())} frames recorded")
     return 0
 
@@ -122,13 +129,13 @@ def cmd_acquire(args) -> int:
         raise UsageError(f"{out}: exists; choose another --out")
     if args.network:
         raise UsageError("acquire: the session config's [network] table is its network (its nodes get --network CONFIG)")
-    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug, args.view)
+    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug, args.view, args.run_id)
 
 
 def cmd_view(args) -> int:
     from acquisition.view_node import run_view
 
-    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args))
+    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id)
 
 
 def cmd_replay(args) -> int:
@@ -197,21 +204,25 @@ def cmd_process(args) -> int:
     if not (args.session or args.config):
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
     cfg = load_config(args.config) if args.config else None
+    run = args.run_id
     stop = _until_signalled()
     with open_session(args.listen, args.connect, _security(args, cfg)) as z:
         if cfg is None:
-            cfg = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
-            if cfg is None and stop.is_set():
+            found = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
+            if found is None and stop.is_set():
                 print(f"process --session {args.session}: stopped before the session's config arrived", file=sys.stderr)
                 return 0
-            if cfg is None:
+            if found is None:
                 raise UsageError(f"process --session {args.session}: no config from the session within {CONFIG_WAIT_S:g} s (is its master driver or a replay running?)")
-        node = ProcessingNode(z, cfg, args.iq)
+            cfg, run = found[0], run or found[1]
+        node = ProcessingNode(z, cfg, args.iq, run=run)
         try:
-            while not stop.wait(0.2):
+            while not stop.wait(0.2) and not node.node.failed.is_set():
                 pass
         finally:
             node.stop()
+    if node.node.failure is not None:
+        raise node.node.failure
     print(f"processing {cfg.name}: {node.counts['processed']} of {node.counts['assembled']} volumes processed, {node.counts['skipped']} skipped, {node.counts['localizations']} localizations")
     return 0
 
@@ -233,7 +244,9 @@ def _readable(path: str) -> None:
         raise UsageError(f"{path}: no such file")
 
 
-def _endpoints(p: argparse.ArgumentParser) -> None:
+def _endpoints(p: argparse.ArgumentParser, run: bool = True) -> None:
+    if run:
+        p.add_argument("--run", dest="run_id", metavar="ID", help="the acquisition run to belong to (acquire gives its nodes one; default: adopt the session's)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--network", metavar="FILE", help="a TOML file whose [network] table gives authentication and TLS (a session config will do)")
@@ -253,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("validate", help="check a config and print the derived figures")
     s.add_argument("config")
+    s.add_argument("--out", default="out", help="where the session would be recorded: its expected size must fit there (default out/, acquire's)")
     s.set_defaults(run=cmd_validate)
 
     s = sub.add_parser("simulate", help="render a simulated session to frame files (no zenoh)")
@@ -272,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--session", required=True)
     s.add_argument("--out", required=True)
     s.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4")
+    s.add_argument("--flush-interval", type=float, default=1.0, metavar="S", help="close the chunk in progress and sync it to disk at least this often (default 1 s: what a crash may lose)")
     s.add_argument("--force", action="store_true", help="overwrite an existing file")
     _endpoints(s)
     s.set_defaults(run=cmd_record)
@@ -297,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     pace.add_argument("--rate", type=float, default=1.0, help="speed factor on the recorded timing (default 1)")
     pace.add_argument("--max", action="store_true", help="as fast as the consumers take it")
     s.add_argument("--session", help="publish under another session name")
-    _endpoints(s)
+    _endpoints(s, run=False)  # a replay is of the recorded run
     s.set_defaults(run=cmd_replay)
 
     s = sub.add_parser("process", help="processing node on a live session (--session S | --config CONFIG), or --from IN.mcap --out OUT.mcap offline")
@@ -344,9 +359,9 @@ def main(argv: list[str] | None = None) -> int:
         return BAD_INPUT if exc.code else 0
     try:
         return args.run(args)
-    except (ConfigError, FrameError, NetworkError, RecordingError, UsageError) as exc:
+    except (ConfigError, DiskSpaceError, FrameError, NetworkError, RecordingError, UsageError) as exc:
         code, message = BAD_INPUT, str(exc)
-    except UnitError as exc:
+    except (RunFailure, UnitError) as exc:
         code, message = RUNTIME_FAILURE, str(exc)
     except KeyboardInterrupt:
         code, message = RUNTIME_FAILURE, "interrupted"

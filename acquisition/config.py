@@ -82,6 +82,7 @@ class NetworkSettings:
     tls_ca: str | None = None  # PEM: the lab's certificate authority
     tls_certificate: str | None = None  # PEM: this host's certificate (signed by tls_ca)
     tls_private_key: str | None = None  # PEM: its private key
+    stale_s: float = 5.0  # a node whose last status is older than this is reported stale
 
     @property
     def tls(self) -> bool:
@@ -95,6 +96,7 @@ class NetworkSettings:
 @dataclass(frozen=True)
 class RecordingSettings:
     compression: str = "lz4"
+    flush_interval_s: float = 1.0  # the chunk in progress is closed and synced at least this often
 
 
 @dataclass(frozen=True)
@@ -134,9 +136,12 @@ class SessionConfig:
         """Rebuild from :meth:`to_dict` output (a recording's config), re-validating it."""
         try:
             cfg = _build(cls, data)
-        except (TypeError, KeyError, ValueError) as exc:
-            raise ConfigError("config", f"not a valid session config ({exc})", source) from None
-        validate(cfg, source)
+            validate(cfg, source)
+        except ConfigError:
+            raise
+        except (TypeError, KeyError, ValueError, AttributeError, IndexError, ArithmeticError) as exc:
+            # a config frame's fields can be any JSON: whatever they break is this error
+            raise ConfigError("config", f"not a valid session config ({type(exc).__name__}: {exc})", source) from None
         return cfg
 
 
@@ -153,12 +158,15 @@ def _plain(value):
 def _build(cls, data):
     """Inverse of dataclasses.asdict for our (nested, tuple-holding) settings classes."""
     if dataclasses.is_dataclass(cls):
-        names = {f.name for f in dataclasses.fields(cls)}
-        extra = set(data) - names
+        if not isinstance(data, dict):
+            raise TypeError(f"{cls.__name__}: an object, not {type(data).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        extra = set(data) - set(fields)
         if extra:
             raise KeyError(f"unknown field(s) {sorted(extra)} in {cls.__name__}")
         kwargs = {}
         for name, value in data.items():
+            _check_scalar(cls.__name__, name, fields[name].type, value)
             kwargs[name] = _build(_TYPES.get((cls.__name__, name)), value)
         return cls(**kwargs)
     if cls == "units":
@@ -166,6 +174,22 @@ def _build(cls, data):
     if isinstance(data, list):
         return tuple(_build(None, v) for v in data)
     return data
+
+
+_SCALARS = {"float": (int, float), "int": (int,), "str": (str,), "bool": (bool,)}
+
+
+def _check_scalar(owner: str, name: str, annotation: str, value) -> None:
+    """A field annotated as a plain scalar (optionally ``| None``) must hold one."""
+    kinds = [k.strip() for k in str(annotation).split("|")]
+    if not all(k in _SCALARS or k == "None" for k in kinds):
+        return  # tuples, dicts, nested settings: checked by what builds and validates them
+    if value is None and "None" in kinds:
+        return
+    if isinstance(value, bool) and "bool" not in kinds:
+        raise TypeError(f"{owner}.{name}: {value!r} is not a {' or '.join(kinds)}")
+    if not any(isinstance(value, _SCALARS[k]) for k in kinds if k != "None"):
+        raise TypeError(f"{owner}.{name}: {value!r} is not a {' or '.join(kinds)}")
 
 
 _TYPES: dict[tuple[str, str], Any] = {
@@ -466,7 +490,11 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     network = _network(root.table("network"))
 
     t = root.table("recording")
-    recording = RecordingSettings(compression=t.get("compression", _choice(*COMPRESSIONS), "lz4"))
+    d = RecordingSettings()
+    recording = RecordingSettings(
+        compression=t.get("compression", _choice(*COMPRESSIONS), d.compression),
+        flush_interval_s=t.get("flush_interval_s", _number, d.flush_interval_s, lambda v: 0.05 <= v <= 3600),
+    )
     t.finish()
 
     t = root.table("link")
@@ -507,7 +535,13 @@ def _existing_file(v) -> str:
 
 def _network(t: _Table) -> NetworkSettings:
     files = {k: t.get(k, _existing_file, None) for k in ("password_file", "users_file", "tls_ca", "tls_certificate", "tls_private_key")}
-    network = NetworkSettings(listen=t.get("listen", _list_of(_string), ()), connect=t.get("connect", _list_of(_string), ()), user=t.get("user", _string, None), **files)
+    network = NetworkSettings(
+        listen=t.get("listen", _list_of(_string), ()),
+        connect=t.get("connect", _list_of(_string), ()),
+        user=t.get("user", _string, None),
+        stale_s=t.get("stale_s", _number, NetworkSettings.stale_s, lambda v: 0.5 <= v <= 3600),
+        **files,
+    )
     t.finish()
     if (network.user is None) != (network.password_file is None) or (network.user is not None and network.users_file is None):
         raise t.error("user", "user, password_file and users_file go together (zenoh user/password authentication)")
@@ -656,3 +690,40 @@ def derived_figures(cfg: SessionConfig) -> dict[str, float]:
         "session_bytes": bytes_per_volume_unit * len(cfg.units) * cfg.volumes,
         "session_duration_s": cfg.volumes / seq.volume_rate_hz,
     }
+
+
+def processing_box(cfg: SessionConfig) -> tuple[tuple[tuple[float, float], ...], tuple[int, int, int]]:
+    """The processing node's box: ((x0, x1), (y0, y1), (z0, z1)) in m, first and last voxel
+    centres, and its shape in voxels. ``[processing]``'s roi, by default the imaged box of
+    ``[receive]``, at ``voxel_m``."""
+    p, rx = cfg.processing, cfg.receive
+    bounds = (p.roi_x_m or (-rx.half_width_m, rx.half_width_m), p.roi_y_m or (-rx.half_width_m, rx.half_width_m), p.roi_z_m or rx.depth_m)
+    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, p.voxel_m))
+    return bounds, shape
+
+
+# What a recording holds beyond the channel data. Upper bounds, without compression (noisy
+# channel data barely compress): a frame's JSON header and padding and MCAP's message
+# record and index entry; truth, motion, pose, localizations, events and their /viz views
+# per volume (tens of bubbles, a few hundred localizations); every node's status at 1 Hz.
+RF_FRAME_OVERHEAD_BYTES = 2048  # + 64 per transmit: its trigger_ns and unit_clock_ns
+SMALL_TOPICS_BYTES_PER_VOLUME = 16 * 1024
+STATUS_BYTES_PER_S = 16 * 1024
+RESULT_FRAME_OVERHEAD_BYTES = 4096  # the b-mode volume's and its three MIP images'
+
+
+def expected_recording_bytes(cfg: SessionConfig, volumes: int | None = None) -> int:
+    """The size a live recording of ``volumes`` (default: all) of this session may reach.
+
+    The channel data (``derived_figures``' ``session_bytes``), their framing, the small
+    topics (truth, motion, localizations, status, events) and, with ``[processing]``
+    enabled, one float32 b-mode volume on the processing box and its three mono8 MIPs
+    per volume (an upper bound: the live node skips volumes to keep up).
+    """
+    volumes = cfg.volumes if volumes is None else volumes
+    seq = cfg.sequence
+    per_volume = len(cfg.units) * (seq.bytes_per_volume + RF_FRAME_OVERHEAD_BYTES + 64 * seq.n_tx) + SMALL_TOPICS_BYTES_PER_VOLUME
+    if cfg.processing.enabled:
+        _, (nx, ny, nz) = processing_box(cfg)
+        per_volume += 4 * nx * ny * nz + nz * nx + nz * ny + ny * nx + RESULT_FRAME_OVERHEAD_BYTES
+    return int(volumes * per_volume + STATUS_BYTES_PER_S * volumes / seq.volume_rate_hz)

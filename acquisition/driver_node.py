@@ -5,6 +5,10 @@ the slave's arming on the sync link), publishes every block on ``ulaop/<s>/rf/<u
 with BLOCK congestion control, and reports its status once a second. The master's driver
 also publishes the config (a frame, and a queryable for late joiners) and, in a
 simulated session, the ground truth of every volume.
+
+Between two reads it answers control commands on ``ulaop/<s>/control/driver-<unit>``
+(hold, re-arm, resume: :mod:`acquisition.control`), and a slave checks its own trigger
+count in every block, so that ``acquire`` can realign it after a missed trigger.
 """
 
 from __future__ import annotations
@@ -17,10 +21,11 @@ from pathlib import Path
 
 from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode
+from acquisition.control import DriverControl
 from acquisition.network import open_session
-from acquisition.node import Node
+from acquisition.node import Node, query_config
 from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
-from recordings import topics
+from recordings import frame, topics
 
 SLAVE_ARM_TIMEOUT_S = 30.0  # how long a master waits for its slave before giving up
 READ_TIMEOUT_S = 0.2
@@ -29,16 +34,17 @@ NO_RECORDER_LINGER_S = 2.0
 SUBSCRIBER_WAIT_S = 10.0  # before the first block, for the recorder's subscription to reach us
 
 
-def default_sync_path(cfg: SessionConfig) -> Path:
-    """Where two simulated units on this host share their trigger line."""
+def default_sync_path(cfg: SessionConfig, run: str | None) -> Path:
+    """Where two simulated units of a run on this host share their trigger line (one per
+    run: two sessions of one name must not fire each other's units)."""
     from drivers.sim_cache import cache_root
 
     root = cache_root(cfg.sim.cache_dir)
     root.mkdir(parents=True, exist_ok=True)
-    return root / f"{cfg.name}.sync"
+    return root / (f"{cfg.name}-{run}.sync" if run else f"{cfg.name}.sync")
 
 
-def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path | None) -> tuple[UnitDriver, object | None]:
+def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[UnitDriver, object | None]:
     """The unit's driver for its backend, and (for a simulated unit) the rendered session.
 
     A ``usb`` unit with ``virtual_device`` is the real USB driver talking to a virtual
@@ -53,7 +59,7 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path | None) -> tup
     from drivers.sim_backend import SimulatedUnit, simulated_hardware
 
     rendered = render(cfg)
-    hardware = simulated_hardware((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path or default_sync_path(cfg), cfg.link.memory_bytes)[unit_name]
+    hardware = simulated_hardware((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path, cfg.link.memory_bytes)[unit_name]
     if unit.backend == "sim":
         return SimulatedUnit(hardware), rendered
     from drivers.usb_backend import UsbUnit
@@ -64,16 +70,22 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path | None) -> tup
     return UsbUnit(unit.name, unit.serial, backend=bus), rendered
 
 
-def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None) -> int:
-    """Run one unit for the session; returns the exit code (0 done, 1 lost or failed)."""
+def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None, run: str | None = None) -> int:
+    """Run one unit for the session; returns 0 when it is done. A unit lost, faulted or in
+    error raises its UnitError after the node's ``error`` event (exit 1).
+
+    ``run``: the acquisition run (``acquire`` gives one). Without it the master starts a
+    new run and the slave joins the master's, from the config it serves."""
     stop = stop or threading.Event()
     volumes = volumes or cfg.volumes
     session_cfg = dataclasses.replace(cfg, volumes=volumes)
     unit_settings = cfg.unit(unit_name)
-    driver, rendered = open_unit(cfg, unit_name, sync_path)
     listen, connect = cfg.network.endpoints(listen, connect)
     with open_session(listen, connect, security or cfg.network) as z:
-        node = Node(z, cfg.name, f"driver-{unit_name}")
+        if run is None:
+            run = messages.new_run_id() if unit_settings.is_master else _masters_run(z, cfg.name, stop)
+        driver, rendered = open_unit(cfg, unit_name, sync_path or default_sync_path(cfg, run))
+        node = Node(z, cfg.name, f"driver-{unit_name}", run)
         queryable = None
         try:
             # Before anything is published: the config and the first blocks must reach
@@ -92,12 +104,13 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 driver.start()
             node.state = "running"
             code = _stream(driver, node, cfg, unit_settings.is_master, rendered, volumes, stop)
-            node.wait_recorded([topics.rf(cfg.name, unit_name)], stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
+            sent = [topics.rf(cfg.name, unit_name)] + ([topics.truth(cfg.name)] if unit_settings.is_master else [])
+            node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
             return code
         except (DeviceLost, UnitFault) as exc:
             node.state = "fault"
             node.event("error", "unit_lost" if isinstance(exc, DeviceLost) else "unit_fault", str(exc))
-            return 1
+            raise  # exit 1 with the one error line
         except UnitError as exc:
             node.state = "fault"
             node.event("error", "unit_error", str(exc))
@@ -107,6 +120,18 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 queryable.undeclare()
             driver.close()
             node.close()
+
+
+def _masters_run(z, session_name: str, stop: threading.Event) -> str:
+    """The run of the master's config frame (a slave started without ``--run``)."""
+    deadline = time.monotonic() + SLAVE_ARM_TIMEOUT_S
+    while not stop.is_set() and time.monotonic() < deadline:
+        data = query_config(z, session_name, 1.0)
+        run = frame.decode(data).header.get("run") if data is not None else None
+        if isinstance(run, str) and run:
+            return run
+        stop.wait(0.2)
+    raise UnitStateError(f"session {session_name!r}: no run from the master's config within {SLAVE_ARM_TIMEOUT_S:g} s (start the master's driver, or give both drivers --run)")
 
 
 def _start_master(driver: UnitDriver, node: Node, stop: threading.Event) -> None:
@@ -130,9 +155,11 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
     t_start = time.monotonic()
     blocks = 0
     gaps = _GapTracker(driver.name, node)
+    mode = acquisition_mode(dataclasses.replace(cfg, volumes=volumes))
+    control = DriverControl(node, driver, cfg.unit(driver.name), cfg.sequence, volumes, mode, on_rearm=gaps.realigned)
     while not stop.is_set():
         try:
-            block = driver.read_block(READ_TIMEOUT_S)
+            block = driver.read_block(control.read_timeout(READ_TIMEOUT_S))
         except BlockCorrupt as exc:
             node.counters["corrupt_blocks"] += 1
             node.event("warning", "block_corrupt", str(exc))
@@ -142,6 +169,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             if status.run_complete:
                 break
         else:
+            control.saw(block)  # before the publish, which may wait: a missed trigger is told at once
             t_put = time.perf_counter()
             node.put(rf_key, messages.rf_frame(node.header("rf", rf_key), block))
             node.counters["publish_wait_us"] += int((time.perf_counter() - t_put) * 1e6)
@@ -159,7 +187,10 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
         elapsed = max(time.monotonic() - t_start, 1e-9)
         node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters["bytes"] / elapsed}
         node.publish_status()
+        control.serve()
     gaps.end(volumes if not stop.is_set() else gaps.expected)
+    control.finish(gaps.missing)
+    control.close()
     driver.stop()
     if stop.is_set():
         node.state = "interrupted"
@@ -187,6 +218,12 @@ class _GapTracker:
             self.node.event("warning", "block_missing", f"unit {self.unit}: no block for volume(s) {self.expected}..{volume - 1} (yet)")
         self.expected = max(self.expected, volume + 1)
         c["missing_blocks"] = len(self.missing)
+
+    def realigned(self, volume: int) -> None:
+        """The unit was re-armed at ``volume``: those before it not yet seen are given
+        up (the realignment's event names them), not missing."""
+        self.node.counters["realign_skipped"] += max(0, volume - self.expected)
+        self.expected = max(self.expected, volume)
 
     def end(self, volumes: int) -> None:
         """The run is over: blocks never seen up to ``volumes`` are lost."""

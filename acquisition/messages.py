@@ -6,6 +6,7 @@ node's :meth:`~acquisition.node.Node.header` or :func:`common_header` makes it.
 
 from __future__ import annotations
 
+import secrets
 import time
 
 import numpy as np
@@ -32,8 +33,17 @@ class Sequencer:
         return None if n is None else n - 1
 
 
-def common_header(kind: str, session: str, seq: int, stamp_ns: int | None = None) -> dict:
-    return {"kind": kind, "session": session, "seq": seq, "stamp_ns": time.time_ns() if stamp_ns is None else stamp_ns}
+def new_run_id() -> str:
+    """A fresh run id: 12 hex digits, unique per acquisition run (SPEC section 4, ``run``)."""
+    return secrets.token_hex(6)
+
+
+def common_header(kind: str, session: str, seq: int, stamp_ns: int | None = None, run: str | None = None) -> dict:
+    """The keys every frame starts with; ``run`` (the acquisition run it belongs to) when known."""
+    h = {"kind": kind, "session": session, "seq": seq, "stamp_ns": time.time_ns() if stamp_ns is None else stamp_ns}
+    if run is not None:
+        h["run"] = run
+    return h
 
 
 def config_frame(common: dict, cfg: SessionConfig) -> bytes:

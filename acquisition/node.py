@@ -1,9 +1,19 @@
-"""What every ulaop zenoh node shares: publishers, counters, status, events, liveliness.
+"""What every ulaop zenoh node shares: publishers, counters, status, events, liveliness,
+the run it belongs to, and how it fails.
 
 A node publishes frames (SPEC section 4) with reliable delivery and
 ``CongestionControl.BLOCK`` (raw data is never dropped silently: a slow consumer slows
 the publisher), its ``status`` about once a second, and an ``event`` for anything
 abnormal; it holds a liveliness token while it runs.
+
+Every frame carries the ``run`` id of the acquisition run it belongs to (SPEC section 4):
+a node bound to a run ignores (and counts) the frames of another, so two sessions of the
+same name on one network cannot mix. A node started without one adopts the run of the
+first frame it accepts (:meth:`Node.bind_run`).
+
+A node's threads never die silently: :meth:`Node.thread` runs a target so that an
+unexpected exception becomes an ``error`` event and sets :attr:`Node.failed`, which the
+node's main loop watches to end with exit 1 and a closed file.
 """
 
 from __future__ import annotations
@@ -14,10 +24,13 @@ from collections import Counter
 
 import zenoh
 
+from acquisition.errors import RunFailure
 from acquisition.messages import Sequencer, common_header
 from recordings import frame, topics
 
 STATUS_PERIOD_S = 1.0
+THROTTLE_PERIOD_S = 1.0  # at most one event per (code, reason) in this time
+HELD_SEQ = "held_seq:"  # status counter prefix: the last seq of a key a consumer holds
 
 
 def _matching(pub: zenoh.Publisher) -> bool:
@@ -34,21 +47,82 @@ def query_config(z: zenoh.Session, session_name: str, timeout_s: float) -> bytes
     return None
 
 
+class NodeFailed(RunFailure):
+    """A node ended on a run-time failure (a storage fault, a thread's unexpected error)."""
+
+
+class _Throttle:
+    """At most one report per key per period; the ones held back are counted and the
+    next report carries their number, so a flood costs neither memory nor file space."""
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self._last: dict[tuple, float] = {}
+        self._held: dict[tuple, tuple[int, str]] = {}  # key -> (count, latest message)
+
+    def offer(self, key: tuple, message: str, now: float) -> tuple[int, str] | None:
+        """(count, message) to report now, or None when it is held back."""
+        count = self._held.pop(key, (0, ""))[0] + 1
+        if now - self._last.get(key, -1e18) >= self.period_s:
+            self._last[key] = now
+            return count, message
+        self._held[key] = (count, message)
+        return None
+
+    def due(self, now: float, everything: bool = False) -> list[tuple[tuple, int, str]]:
+        """The held-back reports whose period has passed (all of them with ``everything``)."""
+        out = []
+        for key, (count, message) in list(self._held.items()):
+            if everything or now - self._last.get(key, -1e18) >= self.period_s:
+                del self._held[key]
+                self._last[key] = now
+                out.append((key, count, message))
+        return out
+
+
 class Node:
-    def __init__(self, session: zenoh.Session, session_name: str, node_name: str):
+    def __init__(self, session: zenoh.Session, session_name: str, node_name: str, run: str | None = None):
         self.z = session
         self.session_name = session_name
         self.name = node_name
+        self.run = run
         self.seq = Sequencer()
         self.counters: Counter[str] = Counter()
         self.rates: dict[str, float] = {}
         self.state = "starting"
+        self.failed = threading.Event()
+        self.failure: NodeFailed | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._event_lock = threading.Lock()
+        self._throttle = _Throttle(THROTTLE_PERIOD_S)
         self._last_status = 0.0
-        self._token = session.liveliness().declare_token(topics.alive(session_name, node_name))
+        self.on_own_event = None  # called with each event frame this node publishes (a recorder records its own)
+        self._token = session.liveliness().declare_token(topics.alive(session_name, node_name, run))
 
+    # ---------------------------------------------------------------- the run
+    def bind_run(self, run: str) -> None:
+        """Adopt ``run`` (a node started without one, on the first frame it accepts); its
+        liveliness token is declared anew under it."""
+        if self.run is not None or not isinstance(run, str) or not run:
+            return
+        self.run = run
+        old, self._token = self._token, self.z.liveliness().declare_token(topics.alive(self.session_name, self.name, run))
+        old.undeclare()
+
+    def accepts(self, header: dict) -> bool:
+        """Whether a frame belongs to this node's run. An unbound node accepts every run
+        (it binds to one explicitly), and a frame without a run (from a node that has not
+        learnt it yet, or an old recording) is accepted too; a frame of another run is
+        counted in ``other_run``."""
+        run = header.get("run")
+        if self.run is None or run is None or run == self.run:
+            return True
+        self.counters["other_run"] += 1
+        self.report("warning", "other_run", "", f"frames of run {header.get('run')!r} on session {self.session_name!r} (this is run {self.run!r}): ignored")
+        return False
+
+    # ---------------------------------------------------------------- publishing
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
@@ -79,20 +153,43 @@ class Node:
         self.publisher(key).put(data)
 
     def header(self, kind: str, key: str) -> dict:
-        """The common header keys, taking the next ``seq`` of ``key``."""
+        """The common header keys (with this node's run), taking the next ``seq`` of ``key``."""
         with self._lock:
             seq = self.seq(key)
-        return common_header(kind, self.session_name, seq)
+        return common_header(kind, self.session_name, seq, run=self.run)
 
-    def event(self, level: str, code: str, message: str) -> bytes:
-        """Publish an event; returns its frame (a recorder also writes its own). Safe from
-        several threads: a seq is taken and sent under one lock, so they go out in order."""
+    def event(self, level: str, code: str, message: str, **extra) -> bytes:
+        """Publish an event (``extra``: more header keys); returns its frame (a recorder
+        also writes its own). Safe from several threads: a seq is taken and sent under
+        one lock, so they go out in order."""
         key = topics.event(self.session_name)
         with self._event_lock:
-            h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message}
+            h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message, **extra}
             data = frame.encode(h)
             self.put(key, data)
+        if self.on_own_event is not None:
+            self.on_own_event(data)
         return data
+
+    def report(self, level: str, code: str, reason: str, message: str) -> None:
+        """A throttled event: at most one per (code, reason) per THROTTLE_PERIOD_S; the next
+        one carries ``count``, how many happened since the last report. For what a peer can
+        send in a flood (bad frames, frames of another run, views that fail)."""
+        with self._event_lock:
+            offered = self._throttle.offer((level, code, reason), message, time.monotonic())
+        if offered is not None:
+            self._send_report(level, code, reason, *offered)
+
+    def _send_report(self, level: str, code: str, reason: str, count: int, message: str) -> None:
+        text = message if count == 1 else f"{message} ({count} since the last report)"
+        self.event(level, code, text, reason=reason, count=count)
+
+    def flush_reports(self, everything: bool = False) -> None:
+        """Send the held-back counts whose period has passed (all of them at the end)."""
+        with self._event_lock:
+            due = self._throttle.due(time.monotonic(), everything)
+        for (level, code, reason), count, message in due:
+            self._send_report(level, code, reason, count, message)
 
     def publish_status(self, force: bool = False) -> None:
         """Publish ``status`` if a period has passed since the last one (or ``force``)."""
@@ -100,48 +197,96 @@ class Node:
         if not force and now - self._last_status < STATUS_PERIOD_S:
             return
         self._last_status = now
+        self.flush_reports()
         key = topics.status(self.session_name, self.name)
         h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": dict(self.counters), "rates": dict(self.rates)}
         self.put(key, frame.encode(h))
 
-    def wait_recorded(self, keys: list[str], stop: threading.Event, linger_s: float, timeout_s: float) -> None:
-        """Stay until every recorder has written this node's last frame of each key.
+    # ---------------------------------------------------------------- failing loudly
+    def thread(self, target, name: str) -> threading.Thread:
+        """A started daemon thread running ``target``; an exception it raises fails the
+        node (:meth:`fail`) instead of vanishing with the thread."""
+
+        def run() -> None:
+            try:
+                target()
+            except BaseException as exc:  # noqa: BLE001 - every failure must reach an event
+                self.fail("node_error", f"{self.name}: thread {name} failed: {type(exc).__name__}: {exc}")
+
+        t = threading.Thread(target=run, name=name, daemon=True)
+        t.start()
+        return t
+
+    def fail(self, code: str, message: str, **extra) -> None:
+        """The node cannot go on: an ``error`` event, state "failed", and :attr:`failed`
+        set for the main loop, which then ends with exit 1 (the first failure is kept)."""
+        if self.failure is None:
+            self.failure = NodeFailed(message)
+        self.state = "failed"
+        try:
+            self.event("error", code, message, **extra)
+            self.publish_status(force=True)
+        finally:
+            self.failed.set()
+
+    # ---------------------------------------------------------------- delivery
+    def last_sent(self, keys: list[str]) -> dict[str, int]:
+        """The last ``seq`` this node sent of each of ``keys`` (those it sent at all)."""
+        return {k: self.seq.last(k) for k in keys if self.seq.last(k) is not None}
+
+    def wait_delivered(self, last: dict[str, int], stop: threading.Event, linger_s: float, timeout_s: float) -> None:
+        """Stay until every consumer holds the frame of ``seq`` ``last[key]`` of each key
+        (e.g. :meth:`last_sent`).
 
         Large frames travel through zenoh's shared memory, which dies with this process: a
         sample still queued at a subscriber when the node exits is lost. So the node waits
-        for the recorders' status to show its last ``seq`` of each key written (or for a
-        stop signal, ``timeout_s``, or, with no recorder in the session, ``linger_s``).
+        until the consumers' status shows its last ``seq`` of each key held (counter
+        ``held_seq:<key>``): every recorder for every key, every processing node for the
+        channel data. A consumer whose token is gone, or whose state is "failed", is not
+        waited for; nor is anyone after ``stop``, ``timeout_s``, or, with no consumer in
+        the session, ``linger_s``.
         """
-        last = {k: self.seq.last(k) for k in keys if self.seq.last(k) is not None}
         if not last:
             return
-        written: dict[tuple[str, str], int] = {}
-        recorders: set[str] = set()
+        held: dict[tuple[str, str], int] = {}
+        states: dict[str, object] = {}
+        consumers: set[str] = set()
 
-        def on_status(sample):
+        def on_status(sample) -> None:
             try:
                 h = frame.decode(sample.payload.to_bytes()).header
-            except frame.FrameError:
+                name, counters = h["node"], h["counters"]
+                if not (isinstance(name, str) and isinstance(counters, dict)) or not self.accepts(h):
+                    return
+                states[name] = h["state"]
+                for k in last:
+                    v = counters.get(HELD_SEQ + k)
+                    if isinstance(v, int):
+                        held[(name, k)] = v
+            except (frame.FrameError, KeyError):
                 return
-            for k in last:
-                if "written_seq:" + k in h.get("counters", {}):
-                    written[(h["node"], k)] = h["counters"]["written_seq:" + k]
 
-        def on_alive(sample):
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            (recorders.add if sample.kind == zenoh.SampleKind.PUT else recorders.discard)(name)
+        def on_alive(sample) -> None:
+            name, run = topics.alive_parts(sample.key_expr)
+            if self.run is not None and run not in (None, self.run):
+                return
+            (consumers.add if sample.kind == zenoh.SampleKind.PUT else consumers.discard)(name)
+
+        def waits_for(consumer: str, key: str) -> bool:
+            return consumer.startswith("recorder") or (consumer.startswith("processing") and "/rf/" in key)
 
         self.state = "draining"
         self.publish_status(force=True)
         s = self.session_name
-        subs = [self.z.declare_subscriber(topics.status(s, "recorder$*"), on_status), self.z.liveliness().declare_subscriber(topics.alive(s, "recorder$*"), on_alive, history=True)]
+        subs = [self.z.declare_subscriber(topics.status(s, "*"), on_status), self.z.liveliness().declare_subscriber(topics.alive(s, "*", "*"), on_alive, history=True)]
         t0 = time.monotonic()
         try:
             while not stop.wait(0.05):
                 elapsed = time.monotonic() - t0
-                if recorders and all(written.get((r, k), -1) >= seq for r in recorders for k, seq in last.items()):
+                active = [c for c in list(consumers) if states.get(c) != "failed" and any(waits_for(c, k) for k in last)]
+                if active and all(held.get((c, k), -1) >= seq for c in active for k, seq in last.items() if waits_for(c, k)):
                     break
-                if (not recorders and elapsed > linger_s) or elapsed > timeout_s:
+                if (not active and elapsed > linger_s) or elapsed > timeout_s:
                     break
         finally:
             for sub in subs:
@@ -150,8 +295,9 @@ class Node:
             self.publish_status(force=True)
 
     def close(self) -> None:
-        """Say goodbye (final status), withdraw the liveliness token."""
+        """Say goodbye (the held-back reports, a final status), withdraw the liveliness token."""
         try:
+            self.flush_reports(everything=True)
             self.publish_status(force=True)
         finally:
             self._token.undeclare()

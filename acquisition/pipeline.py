@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquisition.config import SessionConfig
+from acquisition.config import SessionConfig, processing_box
 from processing import clutter, localization, motion
 from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from processing.transforms import apply_pose, invert_pose
@@ -30,9 +30,7 @@ MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too
 
 def processing_grid(cfg: SessionConfig) -> VolumeGrid:
     """The box of ``[processing]`` (default: the imaged box of ``[receive]``) at ``voxel_m``."""
-    p, rx = cfg.processing, cfg.receive
-    bounds = (p.roi_x_m or (-rx.half_width_m, rx.half_width_m), p.roi_y_m or (-rx.half_width_m, rx.half_width_m), p.roi_z_m or rx.depth_m)
-    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, p.voxel_m))
+    bounds, shape = processing_box(cfg)
     return VolumeGrid.spanning(*bounds, shape)
 
 

@@ -22,11 +22,12 @@ import threading
 import time
 from collections import Counter, deque
 
+import numpy as np
 import zenoh
 
 from acquisition import messages
 from acquisition.config import SessionConfig
-from acquisition.node import Node, query_config
+from acquisition.node import HELD_SEQ, Node, query_config
 from acquisition.pipeline import Pipeline
 from drivers.sync import Synchronizer
 from recordings import frame, topics
@@ -38,22 +39,51 @@ SUBSCRIBER_WAIT_S = 5.0
 SUMMARY_VOLUMES = 20  # volumes listed per kind of problem in the closing summary event
 
 
-def wait_for_config(z: zenoh.Session, session_name: str, timeout_s: float, stop: threading.Event) -> SessionConfig | None:
-    """The live session's config, asked of its queryable until it answers."""
+def wait_for_config(z: zenoh.Session, session_name: str, timeout_s: float, stop: threading.Event) -> tuple[SessionConfig, str | None] | None:
+    """The live session's config and run, asked of its queryable until it answers."""
     deadline = time.monotonic() + timeout_s
     while not stop.is_set() and time.monotonic() < deadline:
         data = query_config(z, session_name, 1.0)
         if data is not None:
-            return SessionConfig.from_dict(frame.decode(data).header["config"], source=f"{topics.config(session_name)} (config frame)")
+            h = frame.decode(data).header
+            run = h.get("run")
+            return SessionConfig.from_dict(h["config"], source=f"{topics.config(session_name)} (config frame)"), run if isinstance(run, str) else None
         stop.wait(0.2)
     return None
 
 
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def rf_problem(h: dict, payload: np.ndarray | None, cfg: SessionConfig) -> str | None:
+    """Why an rf frame that passed the codec cannot be one unit's half of a volume of this
+    session (its fields can still be anything), or None."""
+    seq = cfg.sequence
+    n_tx = seq.n_tx
+    if h.get("unit") not in tuple(u.name for u in cfg.units):
+        return f"unit {h.get('unit')!r} is not a unit of session {cfg.name!r}"
+    volume = h.get("volume")
+    if not (_is_int(volume) and 0 <= volume < cfg.volumes):
+        return f"volume {volume!r} is not in 0..{cfg.volumes - 1}"
+    for key in ("trigger_ns", "unit_clock_ns"):
+        v = h.get(key)
+        if not (isinstance(v, list) and len(v) == n_tx and all(_is_int(t) and 0 <= t < 2**63 for t in v)):
+            return f"{key} is not a list of {n_tx} clock readings (ns)"
+    if h.get("fs_hz") != seq.fs_hz or h.get("t0_s") != seq.t0_s:
+        return f"fs_hz {h.get('fs_hz')!r} / t0_s {h.get('t0_s')!r} are not the session's {seq.fs_hz!r} / {seq.t0_s!r}"
+    expected = (n_tx, 256, seq.n_samples)
+    if payload is None or payload.dtype != np.int16 or payload.shape != expected:
+        got = "no payload" if payload is None else f"{payload.dtype} {list(payload.shape)}"
+        return f"payload is {got}, not int16 {list(expected)}"
+    return None
+
+
 class ProcessingNode:
-    def __init__(self, z: zenoh.Session, cfg: SessionConfig, with_iq: bool = False, node_name: str = "processing"):
+    def __init__(self, z: zenoh.Session, cfg: SessionConfig, with_iq: bool = False, node_name: str = "processing", run: str | None = None):
         self.cfg = cfg
         self.with_iq = with_iq
-        self.node = Node(z, cfg.name, node_name)
+        self.node = Node(z, cfg.name, node_name, run)
         self.pipeline = Pipeline(cfg)
         self.sync = Synchronizer(cfg.units)
         self.counts: Counter[str] = Counter()
@@ -68,19 +98,42 @@ class ProcessingNode:
         self.node.wait_for_recorder(SUBSCRIBER_WAIT_S)
         self.node.state = "running"
         self.node.publish_status(force=True)
-        self._worker = threading.Thread(target=self._work, name="processing", daemon=True)
-        self._worker.start()
+        self._worker = self.node.thread(self._work, "processing")
+        self._ticker = self.node.thread(self._tick, "processing-status")
 
     # ---------------------------------------------------------------- receive side (zenoh thread)
     def _on_rf(self, sample) -> None:
+        """zenoh's callback: it must survive any frame (one that raised would be lost
+        without a word), so every failure is a counted, throttled ``bad_frame``."""
         key = str(sample.key_expr)
         try:
-            f = frame.decode(sample.payload.to_bytes())
-            h = f.header
-            unit, volume, trigger, clock = h["unit"], int(h["volume"]), h["trigger_ns"], h["unit_clock_ns"]
-        except (frame.FrameError, KeyError, TypeError, ValueError) as exc:
-            self._problem("bad_frame", f"{key}: {exc}")
+            self._take_rf(key, sample.payload.to_bytes())
+        except Exception as exc:  # noqa: BLE001 - a bug here must not silence the subscription
+            self._bad_frame(key, "error", f"{type(exc).__name__}: {exc}")
+
+    def _bad_frame(self, key: str, reason: str, message: str) -> None:
+        with self._cv:
+            self.counts["bad_frame"] += 1
+        self.node.report("warning", "bad_frame", reason, f"{key}: {message}")
+
+    def _take_rf(self, key: str, data: bytes) -> None:
+        try:
+            f = frame.decode(data)
+        except frame.FrameError as exc:
+            self._bad_frame(key, exc.reason, str(exc))
             return
+        h = f.header
+        if f.kind != "rf" or not self.node.accepts(h):
+            if f.kind != "rf":
+                self._bad_frame(key, "kind", f"a {f.kind!r} frame on a channel-data key")
+            return
+        why = rf_problem(h, f.payload, self.cfg)
+        if why is not None:
+            self._bad_frame(key, "rf", f"seq {f.seq}: {why}")
+            return
+        self.node.bind_run(h.get("run"))  # a node given only the config joins the run of the data
+        unit, volume, trigger, clock = h["unit"], h["volume"], h["trigger_ns"], h["unit_clock_ns"]
+        self.node.counters[HELD_SEQ + key] = f.seq  # the payload is this process's copy now
         with self._cv:
             self.counts["blocks"] += 1
             done, problems = self.sync.add(unit, volume, trigger, clock, f.payload)
@@ -154,6 +207,12 @@ class ProcessingNode:
         if info.get("dropped_volumes"):
             self.counts["unfiltered"] += info["dropped_volumes"]
 
+    def _tick(self) -> None:
+        """Status once a period even while the worker spends seconds on one volume."""
+        while not self._stopping:
+            time.sleep(0.25)
+            self._status()
+
     def _status(self) -> None:
         elapsed = max(time.monotonic() - self._t0, 1e-9)
         with self._cv:
@@ -176,8 +235,9 @@ class ProcessingNode:
             self._stopping = True
             self._cv.notify()
         self._worker.join()
+        self._ticker.join()
         self._status()
         s = self.cfg.name
         keys = [topics.volume(s, "bmode"), topics.volume(s, "iq"), topics.motion(s), topics.loc(s)]
-        self.node.wait_recorded(keys, stop or threading.Event(), NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
+        self.node.wait_delivered(self.node.last_sent(keys), stop or threading.Event(), NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
         self.node.close()

@@ -4,30 +4,49 @@ Receiving and writing are decoupled by a bounded queue (by count and by bytes): 
 disk cannot keep up the queue fills, the zenoh subscriber's FIFO fills behind it, and the
 publishers' BLOCK congestion control slows the sources. Nothing is dropped and memory
 stays bounded; the backlog shows in ``status`` and a warning ``event`` says when the
-recorder falls behind. Frames that fail validation are counted, reported and not written.
+recorder falls behind.
+
+What reaches the file, and what does not:
+
+- A frame the codec rejects is counted and reported (``bad_frame``, throttled), not written.
+- A frame that passes the codec is written verbatim, whatever its fields say: it is a
+  frame of the session. What the recorder derives from it (the session metadata of a
+  config frame, the ``/viz`` views) is skipped when the frame is wrong for that use,
+  counted per reason and reported (``bad_frame`` / ``view_error``, throttled).
+- A frame of another run (SPEC section 4, ``run``) is counted and ignored.
+- The chunk in progress is closed every ``flush_interval_s`` (and synced to the disk), so
+  a killed recorder or a power cut loses at most about that much.
+- A write error (disk full, file-size limit, I/O error, read-only file system), or free
+  space down to what closing the file needs, ends the recording: the file is closed (a
+  valid indexed file where the space allows, else a cut file ending on its last complete
+  record), ``recording_failed`` is published, and the node exits 1.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import zenoh
 
-from acquisition.node import Node, query_config
+from acquisition.config import ConfigError, SessionConfig
+from acquisition.node import HELD_SEQ, Node, query_config
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
+from recordings.storage import DiskSignal, DiskWatch
 from recordings.viz import write_views
 
 ZENOH_FIFO = 64  # samples queued inside zenoh before it pushes back on the publishers
 QUEUE_BYTES = 512 * 2**20  # the writer's queue holds at most this much
 BEHIND_WARNING = 0.75  # an event when the queue is this full
+FLUSH_INTERVAL_S = 1.0
 
 
 def software_version() -> str:
@@ -40,24 +59,29 @@ def software_version() -> str:
 @dataclass
 class RecorderStats:
     frames: Counter = field(default_factory=Counter)  # per topic
-    bad_frames: Counter = field(default_factory=Counter)  # per reason
     bytes: int = 0
     max_backlog_bytes: int = 0
+    last_seq: dict[str, int] = field(default_factory=dict)  # per topic, the last written
 
 
 class _ByteBoundedQueue:
-    """A FIFO bounded by the bytes it holds; put blocks when full (back-pressure)."""
+    """A FIFO bounded by the bytes it holds; put blocks when full (back-pressure). Once
+    closed, put discards at once: a recorder that stopped writing must never hold the
+    publishers back."""
 
     def __init__(self, max_bytes: int):
         self.max_bytes = max_bytes
         self.bytes = 0
+        self.closed = False
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._cv = threading.Condition()
 
     def put(self, item, size: int) -> None:
         with self._cv:
-            while self.bytes + size > self.max_bytes and self.bytes > 0:
+            while self.bytes + size > self.max_bytes and self.bytes > 0 and not self.closed:
                 self._cv.wait()
+            if self.closed:
+                return
             self.bytes += size
         self._q.put((item, size))
 
@@ -68,35 +92,56 @@ class _ByteBoundedQueue:
             self._cv.notify_all()
         return item
 
+    def close(self) -> None:
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()
+
     def qsize(self) -> int:
         return self._q.qsize()
 
 
-class Recorder:
-    """Subscribes to ``ulaop/<s>/**`` and writes MCAP until :meth:`stop`."""
+def _describe_os_error(exc: OSError) -> str:
+    name = errno.errorcode.get(exc.errno, "") if exc.errno else ""
+    return f"{exc.strerror or exc}" + (f" ({name})" if name else "")
 
-    def __init__(self, z: zenoh.Session, session_name: str, out: Path, compression: str = "lz4", node_name: str = "recorder"):
-        self.node = Node(z, session_name, node_name)
+
+class Recorder:
+    """Subscribes to ``ulaop/<s>/**`` and writes MCAP until :meth:`stop` or a failure
+    (:attr:`node`'s ``failed``, with the reason in its ``failure``)."""
+
+    def __init__(self, z: zenoh.Session, session_name: str, out: Path, compression: str = "lz4", node_name: str = "recorder", run: str | None = None, flush_interval_s: float = FLUSH_INTERVAL_S, disk: DiskWatch | None = None):
+        self.node = Node(z, session_name, node_name, run)
+        self.node.on_own_event = self._own_events_append
         self.session_name = session_name
         self.out = out
+        self.flush_interval_s = flush_interval_s
         self.stats = RecorderStats()
         self.writer = FrameWriter(out, compression=compression, software_version=software_version())
+        self._disk = disk or DiskWatch(out)
         self._queue = _ByteBoundedQueue(QUEUE_BYTES)
+        self._own: deque[bytes] = deque()  # this node's own events, recorded by the writer
+        self._write_lock = threading.Lock()
         self._stop = threading.Event()
         self._warned = False
         self._config_written = False
         self._config_seqs: set[int] = set()
         self._next_seq: dict[tuple, int] = {}
+        self._unflushed = 0  # messages since the last flush
+        self._flushed_at = time.monotonic()
         # Remote origin only: with a local subscriber on its own keys, the recorder's own
         # status put would wait on its own full FIFO, which it cannot drain (deadlock).
         self._sub = z.declare_subscriber(topics.everything(session_name), zenoh.handlers.FifoChannel(ZENOH_FIFO), allowed_origin=zenoh.Locality.REMOTE)
         self._samples = self._sub.handler  # received on apart from the subscriber, which stop() undeclares
-        self._rx = threading.Thread(target=self._receive, name="recorder-rx", daemon=True)
-        self._wx = threading.Thread(target=self._write, name="recorder-writer", daemon=True)
-        self._rx.start()
-        self._wx.start()
+        self._subscribed = True
+        self._rx = self.node.thread(self._receive, "recorder-rx")
+        self._wx = self.node.thread(self._write, "recorder-writer")
         self._fetch_config(z)
         self.node.state = "recording"
+
+    @property
+    def failed(self) -> threading.Event:
+        return self.node.failed
 
     # -- receive: zenoh -> queue
     def _receive(self) -> None:
@@ -108,51 +153,152 @@ class Recorder:
             data = sample.payload.to_bytes()  # the one copy: zenoh offers no zero-copy receive
             self._queue.put((str(sample.key_expr), time.time_ns(), data), len(data))
 
+    def _own_events_append(self, data: bytes) -> None:
+        self._own.append(data)
+
     # -- write: queue -> MCAP
     def _write(self) -> None:
         while True:
             try:
-                key, log_time, data = self._queue.get(timeout=0.05)
+                item = self._queue.get(timeout=0.05)
             except queue.Empty:
+                item = None
+                if self._stop.is_set() and self._queue.qsize() == 0 and not self._own:
+                    return
+            if self.writer.closed:  # failed: what is still queued is dropped, the publishers go on
+                self._own.clear()
                 if self._stop.is_set() and self._queue.qsize() == 0:
                     return
-                self._report()
                 continue
-            self._record(key, log_time, data)
-            self._report()
+            if item is not None:
+                self.take(*item)
+            else:
+                with self._write_lock:
+                    self._housekeeping()
 
-    def _record(self, key: str, log_time: int, data: bytes) -> None:
+    def take(self, key: str, log_time: int, data: bytes) -> None:
+        """Record one frame (and this node's own events raised meanwhile); a storage
+        fault ends the recording. The writer thread's path, safe from any thread."""
+        with self._write_lock:
+            self._guarded(self._take, key, log_time, data)
+            self._housekeeping()
+
+    def _housekeeping(self) -> None:
+        """This node's own events into the file, the periodic work (which may raise more)."""
+        self._record_own()
+        self._guarded(self._tick)
+        self._record_own()
+
+    def _record_own(self) -> None:
+        while self._own and not self.writer.closed:
+            self._guarded(self._take, topics.event(self.session_name), time.time_ns(), self._own.popleft())
+
+    def _guarded(self, step, *args) -> None:
+        if self.writer.closed:
+            return
+        try:
+            step(*args)
+        except OSError as exc:
+            self._end(_describe_os_error(exc))
+
+    def _take(self, key: str, log_time: int, data: bytes) -> None:
+        """One frame: checked by the codec, written verbatim, then what derives from it."""
         try:
             f = frame.decode(data)
         except frame.FrameError as exc:
-            self.stats.bad_frames[exc.reason] += 1
             self.node.counters[f"bad_frames_{exc.reason}"] += 1
-            self._event("warning", "bad_frame", f"{key}: {exc}")
+            self.node.report("warning", "bad_frame", exc.reason, f"{key}: {exc}")
+            return
+        if not self.node.accepts(f.header):
             return
         if f.kind == "config":
             # the same frame may come twice: published, and answered to our query
             if f.seq in self._config_seqs:
                 return
             self._config_seqs.add(f.seq)
-        self.writer.write_frame(key, data, log_time, int(f.header["stamp_ns"]))
-        seq = int(f.header["seq"])
-        stream = (key, f.header.get("node")) if f.kind == "event" else (key, None)  # events: one seq per node
+        self.writer.write_frame(key, data, log_time, f.header["stamp_ns"])
+        self._unflushed += 1
+        self._account(key, f, len(data))
+        if f.kind == "config" and not self._config_written:
+            self._session_metadata(key, f)
+        try:
+            write_views(self.writer, f, log_time)
+        except OSError:
+            raise
+        except Exception as exc:  # a frame whose fields do not make a view: recorded, not shown
+            self.node.counters[f"view_errors_{f.kind}"] += 1
+            self.node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no /viz view ({type(exc).__name__}: {exc})")
+
+    def _account(self, key: str, f: frame.Frame, size: int) -> None:
+        seq = f.seq
+        node = f.header.get("node")
+        stream = (key, node if isinstance(node, str) else None) if f.kind == "event" else (key, None)  # events: one seq per node
         expected = self._next_seq.get(stream, 0)
         if seq > expected:
             self.node.counters["lost"] += seq - expected  # a gap in seq is a loss (SPEC section 4)
-            self._event("warning", "frames_lost", f"{key}: {seq - expected} frame(s) missing before seq {seq}")
+            self.node.report("warning", "frames_lost", key, f"{key}: {seq - expected} frame(s) missing before seq {seq}")
         self._next_seq[stream] = max(expected, seq + 1)
-        self.node.counters[f"written_seq:{key}"] = seq  # publishers wait on it before they leave
+        self.node.counters[HELD_SEQ + key] = seq  # publishers wait on it before they leave
+        self.stats.last_seq[key] = seq
         self.stats.frames[key] += 1
-        self.stats.bytes += len(data)
-        if f.kind == "config" and not self._config_written:
-            self.writer.set_session(json.dumps(f.header["config"]))
-            self._config_written = True
-        write_views(self.writer, f, log_time)
+        self.stats.bytes += size
 
-    def _event(self, level: str, code: str, message: str) -> None:
-        """Publish an event and record it: the subscription hears only remote nodes."""
-        self._record(topics.event(self.session_name), time.time_ns(), self.node.event(level, code, message))
+    def _session_metadata(self, key: str, f: frame.Frame) -> None:
+        """The first valid config frame becomes the file's session record (and, for a
+        recorder started without a run, its run). One that is not a session config is
+        recorded as a frame but describes nothing."""
+        try:
+            SessionConfig.from_dict(f.header["config"], source=f"{key} seq {f.seq}")
+        except ConfigError as exc:
+            self.node.counters["bad_frames_config"] += 1
+            self.node.report("warning", "bad_frame", "config", f"{key} seq {f.seq}: not a session config, no session metadata from it ({exc})")
+            return
+        self.writer.set_session(json.dumps(f.header["config"]))
+        self._config_written = True
+        run = f.header.get("run")
+        if isinstance(run, str):
+            self.node.bind_run(run)
+
+    def _tick(self) -> None:
+        """After every frame and when idle: close the chunk when it is due, watch the disk,
+        publish the status."""
+        now = time.monotonic()
+        if self._unflushed and now - self._flushed_at >= self.flush_interval_s:
+            self.writer.flush(sync=True)
+            self._unflushed = 0
+            self._flushed_at = now
+        elif not self._unflushed:
+            self._flushed_at = now
+        signal = self._disk.update(self.writer.bytes_written, now)
+        if signal is DiskSignal.LOW:
+            self.node.event("warning", "disk_low", self._disk.describe())
+        elif signal is DiskSignal.STOP:
+            self._end(f"the disk is nearly full ({self._disk.describe()})")
+            return
+        self._report()
+
+    def _end(self, reason: str) -> None:
+        """Storage fault: stop taking frames, close what was written, fail loudly."""
+        self._queue.close()
+        self._unsubscribe()
+        cut = "is cut at its last complete chunk (ulaop info and ulaop repair read it)"
+        if self.writer.closed:  # closing it was what failed
+            kept = f"the file could not be finished and {cut}"
+        else:
+            try:
+                self.writer.close()
+                kept = "the file is closed and indexed"
+            except OSError as exc:
+                kept = f"the file could not be finished ({_describe_os_error(exc)}) and {cut}"
+        n = sum(self.stats.frames.values())
+        self.node.fail(
+            "recording_failed",
+            f"{self.out}: recording stopped: {reason}; {n} frames written, {kept}",
+            file=str(self.out),
+            reason=reason,
+            frames=n,
+            last_seq=dict(self.stats.last_seq),
+        )
 
     def _report(self) -> None:
         backlog = self._queue.bytes
@@ -165,7 +311,7 @@ class Recorder:
         n["max_backlog_bytes"] = self.stats.max_backlog_bytes
         if backlog > BEHIND_WARNING * QUEUE_BYTES and not self._warned:
             self._warned = True
-            self._event("warning", "recorder_behind", f"{self.out}: the disk is not keeping up, {backlog / 2**20:.0f} MiB queued; the sources are being slowed")
+            self.node.event("warning", "recorder_behind", f"{self.out}: the disk is not keeping up, {backlog / 2**20:.0f} MiB queued; the sources are being slowed")
         elif backlog < 0.25 * QUEUE_BYTES:
             self._warned = False
         self.node.publish_status()
@@ -176,15 +322,25 @@ class Recorder:
         if data is not None:
             self._queue.put((topics.config(self.session_name), time.time_ns(), data), len(data))
 
+    def _unsubscribe(self) -> None:
+        if self._subscribed:
+            self._subscribed = False
+            self._sub.undeclare()
+
     def counts(self) -> dict[str, int]:
         return dict(self.stats.frames)
 
     def stop(self) -> None:
         """Drain what was received, close the file (a valid, indexed MCAP)."""
-        self._sub.undeclare()
+        self._unsubscribe()
         self._rx.join()
         self._stop.set()
         self._wx.join()
-        self.writer.close()
-        self.node.state = "closed"
+        self.node.flush_reports(everything=True)  # the counts held back, into the file too
+        with self._write_lock:
+            self._record_own()
+            self._guarded(self.writer.close)
+        if not self.failed.is_set():
+            self.node.state = "closed"
+        self.node.on_own_event = None
         self.node.close()

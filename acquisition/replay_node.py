@@ -4,7 +4,9 @@ Frames are republished byte for byte on their recorded keys (``--session NEW`` m
 to another session's keys, rewriting only the header's session name). The recorded config
 is served by a queryable from the start, as the master's driver does live, so a
 processing node that needs the config before it subscribes to the channel data has it
-before the first block is sent.
+before the first block is sent. At the end the replay, like a driver, stays until every
+recorder and processing node holds the last frame it sent (frames travel in this
+process's shared memory, which dies with it), or a bounded time.
 """
 
 from __future__ import annotations
@@ -20,17 +22,19 @@ from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import frame_messages, paced, renamed
 
+NO_CONSUMER_LINGER_S = 2.0  # with no recorder or processing node alive, how long the last frames stay offered
+DELIVERY_TIMEOUT_S = 120.0
 SUBSCRIBER_WAIT_S = 30.0  # for a consumer to come up and its subscription to reach the new publisher (a node starting on a loaded host takes seconds)
 
 
 def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
     stop = stop or threading.Event()
-    recorded, config = _session_and_config(path)
+    recorded, config, run = _session_config_and_run(path)
     session = new_session or recorded
     if config is not None and new_session:
         config = renamed(config, new_session)
     with open_session(listen, connect, security) as z:
-        node = Node(z, session, "replay")
+        node = Node(z, session, "replay", run)  # the recorded run: its frames carry it
         asked = threading.Event()
 
         def answer(query) -> None:
@@ -42,6 +46,7 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
         _wait_for_consumers(node, session, asked)
         node.state = "replaying"
         sent = 0
+        last: dict[str, int] = {}  # the last seq sent of each data key, to wait for
         try:
             for m in paced(frame_messages(iter_frames(path)), rate):
                 if stop.is_set():
@@ -51,14 +56,27 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
                     key, data = topics.with_session(key, new_session), renamed(data, new_session)
                 node.put(key, data)
                 sent += 1
+                if _waited_for(key, session):
+                    try:
+                        last[key] = frame.peek_header(data)["seq"]
+                    except frame.FrameError:
+                        pass  # replayed as recorded; its consumers reject it
                 node.counters["frames"] = sent
                 node.publish_status()
+            # Large frames live in this process's shared memory until the consumers take them.
+            node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)
             node.state = "stopped" if not stop.is_set() else "interrupted"
         finally:
             queryable.undeclare()
             node.close()
     print(f"{path}: {sent} frames replayed on session {session!r}")
     return 0
+
+
+def _waited_for(key: str, session: str) -> bool:
+    """Data keys whose delivery the replay waits for; status and events are per node
+    (their seq is not one stream per key)."""
+    return not (key.startswith(topics.status(session, "")) or key == topics.event(session))
 
 
 def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> None:
@@ -77,18 +95,23 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
             node.wait_for_subscribers(topics.rf(session, unit), max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
 
 
-def _session_and_config(path: Path) -> tuple[str, bytes | None]:
-    """The recorded session name (from the first frame topic) and its config frame, if it
-    was recorded (it comes before the channel data)."""
-    session = None
+def _session_config_and_run(path: Path) -> tuple[str, bytes | None, str | None]:
+    """The recorded session name (from the first frame topic), its config frame if it was
+    recorded (it comes before the channel data), and the run its frames carry."""
+    session = run = None
     for m in frame_messages(iter_frames(path)):
         session = session or topics.session_of(m.topic)
         if session is None:
             continue
+        if run is None:
+            try:
+                run = frame.peek_header(m.data).get("run")
+            except frame.FrameError:
+                pass  # a bad frame is replayed as it was recorded; the run comes from another
         if m.topic == topics.config(session):
-            return session, m.data
+            return session, m.data, run if isinstance(run, str) else None
         if m.topic.startswith(topics.rf(session, "")):
-            return session, None
+            break
     if session is None:
         raise frame.FrameError(f"{path}: holds no ulaop frames", "header")
-    return session, None
+    return session, None, run if isinstance(run, str) else None

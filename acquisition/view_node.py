@@ -48,33 +48,51 @@ class ViewServer:
         self.server.stop()
 
 
-def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
+class LiveView:
+    """A session's frames into a :class:`ViewServer`, through a node that counts and
+    reports (throttled) every frame it cannot show; :meth:`take` never raises."""
+
+    def __init__(self, node: Node, view: ViewServer):
+        self.node, self.view = node, view
+        self.lock = threading.Lock()
+
+    def take(self, key: str, data: bytes) -> None:
+        node = self.node
+        try:
+            f = frame.decode(data)
+        except frame.FrameError as exc:
+            with self.lock:
+                node.counters["bad_frames"] += 1
+            node.report("warning", "bad_frame", exc.reason, f"{key}: {exc}")
+            return
+        try:
+            with self.lock:
+                if not node.accepts(f.header):
+                    return
+                node.bind_run(f.header.get("run"))
+                node.counters[f"{f.kind}_frames"] += 1
+                node.counters["messages"] += self.view.show(f)
+        except Exception as exc:  # noqa: BLE001 - fields that make no view
+            with self.lock:
+                node.counters["view_errors"] += 1
+            node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
+
+
+def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None, run: str | None = None) -> int:
     stop = stop or threading.Event()
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
-    lock = threading.Lock()
     with open_session(listen, connect, security) as z:
-        node = Node(z, session, "view")
+        node = Node(z, session, "view", run)
         node.counters["port"] = view.port
-
-        def on_frame(sample) -> None:
-            try:
-                f = frame.decode(sample.payload.to_bytes())
-                with lock:
-                    node.counters[f"{f.kind}_frames"] += 1
-                    node.counters["messages"] += view.show(f)
-            except (frame.FrameError, ValueError, KeyError) as exc:
-                with lock:
-                    node.counters["bad_frames"] += 1
-                node.event("warning", "bad_frame", f"{sample.key_expr}: {exc}")
-
+        live = LiveView(node, view)
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
-        subs = [z.declare_subscriber(k, on_frame) for k in keys]
+        subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), sample.payload.to_bytes())) for k in keys]
         node.wait_for_recorder(RECORDER_WAIT_S)  # if one is coming: its first status would be lost
         node.state = "running"
         try:
             while not stop.wait(0.5):
-                with lock:
+                with live.lock:
                     node.publish_status()
         finally:
             for s in subs:
@@ -83,4 +101,3 @@ def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, li
             node.close()
             view.stop()
     return 0
-

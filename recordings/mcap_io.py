@@ -143,8 +143,7 @@ class FrameWriter:
         self.messages_written = 0
         # Checked before the file is opened, so a typo replaces no existing recording.
         _check_writer_args(compression, chunk_size)
-        # Opened here (not by Writer(path)) so that its position gives bytes_written.
-        self._file = open(self.path, "wb")
+        self._file = _RecordFile(self.path)
         try:
             self._writer = _mcap_writer(self._file, compression, chunk_size)
             self._writer.start(profile="", library=f"ulaop-stream/{software_version}")
@@ -158,7 +157,7 @@ class FrameWriter:
 
     @property
     def bytes_written(self) -> int:
-        """Bytes handed to the file so far (the chunk in progress is not among them)."""
+        """Bytes in the file so far (the chunk in progress is not among them)."""
         return self._size_at_close if self.closed else self._file.tell()
 
     def __enter__(self) -> FrameWriter:
@@ -248,26 +247,75 @@ class FrameWriter:
         )
         self._session_written = True
 
-    def flush(self) -> None:
-        """Write the chunk in progress now and hand everything to the operating system.
+    def flush(self, sync: bool = False) -> None:
+        """Write the chunk in progress now (and with ``sync``, to the disk itself).
 
-        For a recorder whose topics went quiet (only status frames): without it, minutes
-        of them could wait in memory for the chunk to fill. Each flush ends a chunk, so
-        calling it per frame would cost compression and index size.
+        What a killed writer loses is the chunk in progress; what a power cut loses is
+        also what the operating system has not written back. A recorder calls this with
+        ``sync`` every ``recording.flush_interval_s``, which bounds both. Each flush ends a
+        chunk, so calling it per frame would cost compression and index size.
         """
         self._check_open()
         self._writer.flush()
+        if sync:
+            self._file.sync()
 
     def close(self) -> None:
-        """Write the last chunk, the summary and the footer, and close the file. Idempotent."""
+        """Write the last chunk, the summary and the footer, and close the file. Idempotent.
+
+        If that fails (disk full), the file keeps every record written before, ending on
+        a complete one: a cut recording that :func:`iter_frames` and :func:`repair` read.
+        """
         if self.closed:
             return
         self.closed = True  # even if finishing fails (disk full): the file is done either way
         try:
             self._writer.finish()
         finally:
-            self._size_at_close = self._file.tell()  # counts what the buffer still holds
+            self._size_at_close = self._file.tell()
             self._file.close()
+
+
+class _RecordFile:
+    """The recording's file, written so that it always ends on a whole MCAP record.
+
+    The mcap writer hands over each record (a chunk, its message indexes, the summary)
+    in one ``write``; one that fails part-way (disk full, file-size limit, I/O error) is
+    cut back to where it began before the error goes on, so the bytes on disk stay a
+    sequence of complete records. Unbuffered: the writer's records are large already.
+    """
+
+    def __init__(self, path: Path):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
+        self._position = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        try:
+            while done < len(view):
+                done += os.write(self._fd, view[done:])
+        except OSError:
+            try:
+                os.ftruncate(self._fd, self._position)
+                os.lseek(self._fd, self._position, os.SEEK_SET)
+            except OSError:
+                pass  # the original error is the one to report
+            raise
+        self._position += done
+        return done
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        pass  # unbuffered: every write is with the operating system already
+
+    def sync(self) -> None:
+        os.fdatasync(self._fd) if hasattr(os, "fdatasync") else os.fsync(self._fd)
+
+    def close(self) -> None:
+        os.close(self._fd)
 
 
 # -- reading ---------------------------------------------------------------------------
@@ -586,9 +634,11 @@ def _config_of(value):
 
 
 def _seq_key(topic: str, header: dict) -> tuple:
-    # Several nodes publish on the one event key, each counting its own seq.
-    if header.get("kind") == "event" and "node" in header:
-        return (topic, header["node"])
+    # Several nodes publish on the one event key, each counting its own seq. A frame's
+    # fields can be anything that is JSON: only a string names a node.
+    node = header.get("node")
+    if header.get("kind") == "event" and isinstance(node, str):
+        return (topic, node)
     return (topic,)
 
 

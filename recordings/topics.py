@@ -40,14 +40,30 @@ def event(s: str) -> str:
     return f"{PREFIX}/{s}/event"
 
 
+def control(s: str, node: str) -> str:
+    """A driver node's command queryable (JSON in, JSON out: ``acquisition.control``)."""
+    return f"{PREFIX}/{s}/control/{node}"
+
+
 def everything(s: str) -> str:
     """The key expression a recorder subscribes to."""
     return f"{PREFIX}/{s}/**"
 
 
-def alive(s: str, node: str = "*") -> str:
-    """Liveliness token of a node (not a data key: tokens are never recorded)."""
-    return f"{PREFIX}/{s}/alive/{node}"
+UNBOUND_RUN = "unbound"  # the run chunk of a token whose node has not learnt its run yet
+
+
+def alive(s: str, node: str = "*", run: str | None = "*") -> str:
+    """Liveliness token of a node in a run (not a data key: tokens are never recorded).
+
+    ``run=None`` is a node that has not learnt its run yet (it adopts the first it sees)."""
+    return f"{PREFIX}/{s}/alive/{node}/{UNBOUND_RUN if run is None else run}"
+
+
+def alive_parts(key: str) -> tuple[str, str | None]:
+    """(node, run) of a liveliness token's key; run None for an unbound node."""
+    *_, node, run = str(key).split("/")
+    return node, None if run == UNBOUND_RUN else run
 
 
 def session_of(topic: str) -> str | None:

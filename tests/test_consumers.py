@@ -1,0 +1,263 @@
+"""Every consumer survives any frame that passes the codec (issue 11, items 1 and 8).
+
+A frame can pass the codec and still be wrong in any field. The recorder writes it
+verbatim (it is a frame of the session) and skips only what it derives from it; the
+processing node and the live view skip it; each counts and reports it, throttled. Here
+the handlers run in-process on a real zenoh session, fed by hand-made poison frames of
+every kind and by Hypothesis-generated ones.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from acquisition.config import ConfigError, SessionConfig, builtin_config_path, load_config, parse_config
+from acquisition.network import open_session
+from acquisition.processing_node import ProcessingNode
+from acquisition.recorder_node import Recorder
+from acquisition.view_node import LiveView, ViewServer
+from recordings import frame, topics
+from recordings.mcap_io import inspect, iter_frames, read_metadata
+from tests.nodes import free_endpoint
+
+QUICK = load_config(builtin_config_path("quick"))
+S = QUICK.name
+
+
+def good_event(seq: int) -> tuple[str, bytes]:
+    h = {"kind": "event", "session": S, "seq": seq, "stamp_ns": time.time_ns(), "node": "tester", "level": "info", "code": "ping", "message": f"good {seq}"}
+    return topics.event(S), frame.encode(h)
+
+
+def poison(kind: str, **fields) -> bytes:
+    """A frame of ``kind`` that passes the codec, every required key present, each
+    wrong for its use (lists for strings, strings for numbers, shapes that fit nothing)."""
+    wrong = {
+        "config": {"config": [1, 2, 3]},
+        "rf": {"unit": ["A"], "volume": "7", "event0": None, "tx_index": {}, "trigger_ns": "soon", "unit_clock_ns": [1.5], "fs_hz": "fast", "t0_s": []},
+        "volume": {"volume": -1, "mode": ["bmode"], "origin_m": "here", "spacing_m": [0, 0], "n_tx": "nine"},
+        "motion": {"volume": 2**70, "matrix": [[1, 2], [3]], "stage": 5, "quality": "good"},
+        "loc": {"volume": {"v": 1}},
+        "truth": {"volume": 0, "matrix": "identity"},
+        "status": {"node": ["recorder"], "state": 3, "counters": [1, 2], "rates": "fast"},
+        "event": {"level": 7, "code": None, "message": {"m": 1}, "node": ["a", "b"]},
+    }[kind]
+    payload = {"loc": np.zeros((3, 2), np.float32), "volume": np.zeros((2, 2), np.complex64), "truth": np.zeros(4, np.float64), "rf": np.zeros((2, 3), np.int16)}.get(kind)
+    return frame.encode({"kind": kind, "session": S, "seq": 0, "stamp_ns": 1, **wrong, **fields}, payload)
+
+
+KEYS = {
+    "config": topics.config(S),
+    "rf": topics.rf(S, "A"),
+    "volume": topics.volume(S, "bmode"),
+    "motion": topics.motion(S),
+    "loc": topics.loc(S),
+    "truth": topics.truth(S),
+    "status": topics.status(S, "other"),
+    "event": topics.event(S),
+}
+
+
+@pytest.fixture(scope="module")
+def zsession():
+    with open_session([free_endpoint()]) as z:
+        yield z
+
+
+def test_one_poison_config_frame_stops_nothing_and_is_recorded(zsession, tmp_path):
+    rec = Recorder(zsession, S, tmp_path / "r.mcap")
+    events = [good_event(k) for k in range(21)]
+    for key, data in events[:10]:
+        rec.take(key, time.time_ns(), data)
+    rec.take(topics.config(S), time.time_ns(), poison("config"))
+    for key, data in events[10:]:
+        rec.take(key, time.time_ns(), data)
+    rec.stop()
+    assert not rec.failed.is_set()
+    recorded = [m.data for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
+    assert [d for d in recorded if frame.decode(d).header["node"] == "tester"] == [d for _, d in events]
+    configs = [m.data for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.config(S)]
+    assert configs == [poison("config")]  # the session's frame, verbatim
+    reports = [frame.decode(d).header for d in recorded if frame.decode(d).header["code"] == "bad_frame"]
+    assert len(reports) == 1 and reports[0]["reason"] == "config" and reports[0]["count"] == 1
+    assert read_metadata(tmp_path / "r.mcap") == {}  # a list describes no session
+
+
+def test_a_valid_config_after_a_poison_one_still_becomes_the_session_record(zsession, tmp_path):
+    rec = Recorder(zsession, S, tmp_path / "r.mcap")
+    rec.take(topics.config(S), time.time_ns(), poison("config", config={"session": {"name": "x"}}))
+    good = frame.encode({"kind": "config", "session": S, "seq": 1, "stamp_ns": 1, "config": QUICK.to_dict()})
+    rec.take(topics.config(S), time.time_ns(), good)
+    rec.stop()
+    assert read_metadata(tmp_path / "r.mcap")["config"] == QUICK.to_dict()
+
+
+@pytest.mark.parametrize("kind", sorted(KEYS))
+def test_a_poison_frame_of_each_kind_is_recorded_verbatim_and_the_next_good_one_too(zsession, tmp_path, kind):
+    rec = Recorder(zsession, S, tmp_path / "r.mcap")
+    bad = poison(kind)
+    rec.take(KEYS[kind], time.time_ns(), bad)
+    key, good = good_event(0)
+    rec.take(key, time.time_ns(), good)
+    rec.stop()
+    assert not rec.failed.is_set()
+    by_topic: dict[str, list[bytes]] = {}
+    for m in iter_frames(tmp_path / "r.mcap"):
+        by_topic.setdefault(m.topic, []).append(m.data)
+    assert bad in by_topic[KEYS[kind]]
+    assert good in by_topic[topics.event(S)]
+    assert not inspect(tmp_path / "r.mcap").cut
+
+
+def test_a_flood_of_bad_frames_makes_one_event_per_second_carrying_the_count(zsession, tmp_path):
+    rec = Recorder(zsession, S, tmp_path / "r.mcap")
+    junk = b"ULAF" + bytes(60)  # the codec rejects it: version 0
+    t0 = time.monotonic()
+    n = 0
+    while time.monotonic() - t0 < 2.5:
+        rec.take(topics.rf(S, "B"), time.time_ns(), junk)
+        n += 1
+    rec.stop()
+    reports = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
+    reports = [h for h in reports if h["code"] == "bad_frame"]
+    assert 2 <= len(reports) <= 4  # one a second, and the rest at the end
+    assert sum(h["count"] for h in reports) == n == rec.node.counters["bad_frames_version"]
+
+
+def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
+    rec = Recorder(zsession, S, tmp_path / "r.mcap", run="run-one")
+    mine = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-one", "node": "n", "level": "info", "code": "c", "message": "m"})
+    theirs = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-two", "node": "n", "level": "info", "code": "c", "message": "m"})
+    rec.take(topics.event(S), 1, theirs)
+    rec.take(topics.event(S), 2, mine)
+    rec.stop()
+    data = [m.data for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
+    assert mine in data and theirs not in data
+    assert rec.node.counters["other_run"] == 1
+
+
+@pytest.fixture(scope="module")
+def processing(zsession):
+    node = ProcessingNode(zsession, QUICK)
+    yield node
+    node.stop()
+
+
+@pytest.fixture(scope="module")
+def live_view(zsession):
+    from acquisition.node import Node
+
+    server = ViewServer("127.0.0.1", 0, "test")
+    node = Node(zsession, S, "view")
+    yield LiveView(node, server)
+    node.close()
+    server.stop()
+
+
+@pytest.mark.parametrize("kind", sorted(KEYS))
+def test_the_processing_node_and_the_view_skip_a_poison_frame_of_each_kind(processing, live_view, kind):
+    before = processing.counts["bad_frame"], live_view.node.counters["view_errors"] + live_view.node.counters["bad_frames"]
+    processing._take_rf(topics.rf(S, "A"), poison(kind))
+    live_view.take(KEYS[kind], poison(kind))
+    assert processing.counts["bad_frame"] == before[0] + 1
+    assert not processing.node.failed.is_set() and not live_view.node.failed.is_set()
+
+
+def test_the_processing_node_refuses_an_rf_frame_whose_shape_does_not_fit_the_session(processing):
+    seq = QUICK.sequence
+    h = {"kind": "rf", "session": S, "seq": 0, "stamp_ns": 1, "unit": "A", "volume": 0, "event0": 0, "tx_index": list(range(seq.n_tx)), "trigger_ns": [1] * seq.n_tx, "unit_clock_ns": [1] * seq.n_tx, "fs_hz": seq.fs_hz, "t0_s": seq.t0_s}
+    before = processing.counts["bad_frame"], processing.counts["blocks"]
+    processing._take_rf(topics.rf(S, "A"), frame.encode(h, np.zeros((seq.n_tx, 256, seq.n_samples + 1), np.int16)))
+    assert (processing.counts["bad_frame"], processing.counts["blocks"]) == (before[0] + 1, before[1])
+    processing._take_rf(topics.rf(S, "A"), frame.encode(h, np.zeros((seq.n_tx, 256, seq.n_samples), np.int16)))
+    assert processing.counts["blocks"] == before[1] + 1  # the same header with the right payload is taken
+
+
+# --- fuzzing --------------------------------------------------------------------------
+
+JSON_SCALARS = st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8)
+JSON_VALUES = st.recursive(JSON_SCALARS, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=10)
+PAYLOADS = st.none() | st.builds(
+    lambda dtype, shape: np.zeros(shape, dtype),
+    st.sampled_from([np.dtype(d) for d in frame.ALLOWED_DTYPES]),
+    st.lists(st.integers(0, 4), max_size=3).map(tuple),
+)
+FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+
+@st.composite
+def codec_valid_frames(draw) -> tuple[str, bytes]:
+    """(key, bytes) of a frame that passes the codec: any kind, any values and types
+    in its keys, any payload shape, sometimes a run and extra keys."""
+    kind = draw(st.sampled_from(sorted(frame.REQUIRED_KEYS)))
+    header = {"kind": kind, "session": S, "seq": draw(st.integers(0, 2**40)), "stamp_ns": draw(st.integers(0, 2**63))}
+    for key in frame.REQUIRED_KEYS[kind]:
+        header[key] = draw(JSON_VALUES)
+    header.update(draw(st.dictionaries(st.sampled_from(["run", "node", "reason", "count", "x"]), JSON_VALUES, max_size=2)))
+    return draw(st.sampled_from(sorted(set(KEYS.values())))), frame.encode(header, draw(PAYLOADS))
+
+
+@pytest.fixture(scope="module")
+def fuzz_recorder(zsession, tmp_path_factory):
+    rec = Recorder(zsession, S, tmp_path_factory.mktemp("fuzz") / "fuzz.mcap")
+    yield rec
+    rec.stop()
+    assert not rec.failed.is_set(), rec.node.failure
+    assert not inspect(rec.out).cut
+
+
+@FUZZ
+@given(item=codec_valid_frames())
+def test_no_codec_valid_frame_raises_out_of_the_recorder(fuzz_recorder, item):
+    key, data = item
+    fuzz_recorder.take(key, time.time_ns(), data)
+    h = frame.decode(data).header
+    accepted = not isinstance(h.get("run"), str) or fuzz_recorder.node.run in (None, h["run"])
+    if accepted and h["kind"] != "config" and key != topics.event(S):  # (a config may repeat; the recorder adds its own events)
+        assert fuzz_recorder.stats.last_seq[key] == h["seq"]  # written, whatever its fields
+    assert not fuzz_recorder.failed.is_set()
+
+
+@FUZZ
+@given(item=codec_valid_frames())
+def test_no_codec_valid_frame_raises_out_of_the_processing_node_or_the_view(processing, live_view, item):
+    key, data = item
+    processing._take_rf(topics.rf(S, "A"), data)
+    live_view.take(key, data)
+    assert not processing.node.failed.is_set() and not live_view.node.failed.is_set()
+
+
+@FUZZ
+@given(config=JSON_VALUES)
+def test_a_config_frame_of_any_json_is_a_config_error_or_a_session(config):
+    try:
+        SessionConfig.from_dict(config)
+    except ConfigError:
+        pass
+
+
+@FUZZ
+@given(data=st.dictionaries(st.sampled_from(["session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "faults", "link", "zz"]), st.dictionaries(st.text(max_size=12), JSON_VALUES, max_size=4), max_size=5))
+def test_a_config_dict_in_a_real_config_frame_shape_raises_only_config_error(data):
+    base = QUICK.to_dict()
+    try:
+        SessionConfig.from_dict({**base, **data})
+    except ConfigError:
+        pass
+
+
+@FUZZ
+@given(table=st.sampled_from(["session", "probe", "sequence", "receive", "sim", "processing", "recording", "link", "network"]), key=st.text(min_size=1, max_size=12, alphabet="abcdefghijklmnopqrstuvwxyz_"), value=JSON_SCALARS.filter(lambda v: v is not None))
+def test_the_toml_loader_turns_any_key_and_value_into_a_config_error_or_a_session(table, key, value):
+    line = f"{key} = {str(value).lower() if isinstance(value, bool) else json.dumps(value)}\n"
+    text = builtin_config_path("quick").read_text()
+    text = text.replace(f"[{table}]\n", f"[{table}]\n{line}", 1) if f"[{table}]\n" in text else f"{text}\n[{table}]\n{line}"
+    try:
+        parse_config(text, source="fuzz.toml")
+    except ConfigError:
+        pass

@@ -234,7 +234,7 @@ class Node:
         """The last ``seq`` this node sent of each of ``keys`` (those it sent at all)."""
         return {k: self.seq.last(k) for k in keys if self.seq.last(k) is not None}
 
-    def wait_delivered(self, last: dict[str, int], stop: threading.Event, linger_s: float, timeout_s: float) -> None:
+    def wait_delivered(self, last: dict[str, int], stop: threading.Event, linger_s: float, timeout_s: float) -> list[str]:
         """Stay until every consumer holds the frame of ``seq`` ``last[key]`` of each key
         (e.g. :meth:`last_sent`).
 
@@ -244,10 +244,10 @@ class Node:
         ``held_seq:<key>``): every recorder for every key, every processing node for the
         channel data. A consumer whose token is gone, or whose state is "failed", is not
         waited for; nor is anyone after ``stop``, ``timeout_s``, or, with no consumer in
-        the session, ``linger_s``.
+        the session, ``linger_s``. Returns the consumers that failed meanwhile.
         """
         if not last:
-            return
+            return []
         held: dict[tuple[str, str], int] = {}
         states: dict[str, object] = {}
         consumers: set[str] = set()
@@ -293,6 +293,7 @@ class Node:
                 sub.undeclare()
             self.state = "stopped"
             self.publish_status(force=True)
+        return sorted(c for c, state in states.items() if state == "failed" and any(waits_for(c, k) for k in last))
 
     def close(self) -> None:
         """Say goodbye (the held-back reports, a final status), withdraw the liveliness token."""

@@ -111,8 +111,9 @@ class Recorder:
     (:attr:`node`'s ``failed``, with the reason in its ``failure``)."""
 
     def __init__(self, z: zenoh.Session, session_name: str, out: Path, compression: str = "lz4", node_name: str = "recorder", run: str | None = None, flush_interval_s: float = FLUSH_INTERVAL_S, disk: DiskWatch | None = None):
+        self._own: deque[bytes] = deque()  # this node's own events, recorded by the writer
         self.node = Node(z, session_name, node_name, run)
-        self.node.on_own_event = self._own_events_append
+        self.node.on_own_event = self._own.append
         self.session_name = session_name
         self.out = out
         self.flush_interval_s = flush_interval_s
@@ -120,7 +121,6 @@ class Recorder:
         self.writer = FrameWriter(out, compression=compression, software_version=software_version())
         self._disk = disk or DiskWatch(out)
         self._queue = _ByteBoundedQueue(QUEUE_BYTES)
-        self._own: deque[bytes] = deque()  # this node's own events, recorded by the writer
         self._write_lock = threading.Lock()
         self._stop = threading.Event()
         self._warned = False
@@ -152,9 +152,6 @@ class Recorder:
                 return
             data = sample.payload.to_bytes()  # the one copy: zenoh offers no zero-copy receive
             self._queue.put((str(sample.key_expr), time.time_ns(), data), len(data))
-
-    def _own_events_append(self, data: bytes) -> None:
-        self._own.append(data)
 
     # -- write: queue -> MCAP
     def _write(self) -> None:

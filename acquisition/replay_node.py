@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+from acquisition.errors import RunFailure
 from acquisition.network import open_session
 from acquisition.node import Node
 from acquisition.config import UNIT_NAMES
@@ -64,12 +65,14 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
                 node.counters["frames"] = sent
                 node.publish_status()
             # Large frames live in this process's shared memory until the consumers take them.
-            node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)
+            failed = node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)
             node.state = "stopped" if not stop.is_set() else "interrupted"
         finally:
             queryable.undeclare()
             node.close()
     print(f"{path}: {sent} frames replayed on session {session!r}")
+    if failed:
+        raise RunFailure(f"{path}: replayed, but {', '.join(failed)} failed taking it (its error event says why)")
     return 0
 
 

@@ -588,3 +588,47 @@ def test_random_arrays_and_header_values_round_trip(array, extra, seq):
     assert frame.payload.shape == array.shape and frame.payload.dtype == array.dtype
     assert frame.payload.tobytes() == array.tobytes()
     assert peek_header(buf) == frame.header
+
+
+# Frames assembled byte by byte past the JSON checks: a sound header of a real kind, with
+# a dtype, a shape and a payload that may disagree, and a CRC that may be wrong. Each
+# example says which check it must trip (or none), so every one is reached.
+DTYPE_SPELLINGS = st.sampled_from([*ALLOWED_DTYPES, ">i2", "<f2", "|i1", "<u2", "int16", "<c16", "O", "", "<i2 "])
+
+
+@st.composite
+def frames_past_the_header(draw) -> tuple[bytes, bytes, str | None]:
+    kind = draw(st.sampled_from(sorted(REQUIRED_KEYS)))
+    dtype = draw(DTYPE_SPELLINGS)
+    shape = draw(st.lists(st.integers(0, 6), max_size=4))
+    itemsize = np.dtype(dtype).itemsize if dtype in ALLOWED_DTYPES else 2
+    size = int(np.prod(shape, dtype=np.int64)) * itemsize
+    size += draw(st.sampled_from([0, 0, 0, -1, 1, itemsize])) if size else draw(st.sampled_from([0, 0, 1, 2]))
+    payload = draw(st.binary(min_size=max(size, 0), max_size=max(size, 0)))
+    header = {**header_for(kind), "dtype": dtype, "shape": shape}
+    crc = zlib.crc32(payload)
+    wrong_crc = draw(st.booleans())
+    if wrong_crc:
+        crc ^= draw(st.integers(1, 2**32 - 1))
+    if dtype not in ALLOWED_DTYPES:
+        expected = "dtype"
+    elif len(payload) != int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize:
+        expected = "shape"
+    elif wrong_crc:
+        expected = "crc"
+    else:
+        expected = None
+    return hand_frame(header, payload, crc=crc), payload, expected
+
+
+@PROPERTY
+@given(item=frames_past_the_header())
+def test_frames_past_the_header_reach_the_dtype_shape_and_crc_checks(item):
+    buf, payload, expected = item
+    if expected is None:
+        f = decode(buf)
+        assert f.payload.tobytes() == payload and list(f.payload.shape) == f.header["shape"]
+        return
+    with pytest.raises(FrameError) as info:
+        decode(buf)
+    assert info.value.reason == expected, info.value

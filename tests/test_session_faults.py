@@ -223,3 +223,56 @@ def test_nodes_of_the_same_session_name_with_another_run_are_not_recorded(tmp_pa
     assert rec.stop() == 0, rec.stderr
     messages = [e["message"] for e in events_of(out, session)]
     assert "from this run" in messages and "from another run" not in messages
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 200 MB tmpfs of the test's own, where one can be mounted (root, a mount namespace)."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200m", "tmpfs", str(mount)], capture_output=True, text=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({made.stderr.strip()[:80]})")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], capture_output=True)
+
+
+def test_a_disk_filling_mid_session_warns_then_ends_the_recording_closed_and_indexed(tmp_path, env, session, monkeypatch, small_disk):
+    config = slow_config(tmp_path, session, volumes=24)  # 39 MB: fits, with the 64 MiB reserve
+    rendered(config, env, monkeypatch)
+    out, ep = small_disk / "session.mcap", free_endpoint()
+    p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
+    with SessionWatch(ep, session) as watch:
+        wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}") >= 2, 120, "the recorder to hold blocks")
+        # another program takes the disk: less than the reserve to close the file is left
+        free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
+        (small_disk / "filler").write_bytes(bytes(free - 40 * 2**20))
+    assert p.wait(120) == 1, p.stderr
+    errors = error_lines(p.stderr)
+    assert len(errors) == 1 and str(out) in errors[0] and "nearly full" in errors[0], p.stderr
+    assert "disk_low" in p.stderr
+    assert not is_cut(out)  # ended while it could still be closed: indexed
+    assert inspect(out).topics[topics.rf(session, "A")].messages >= 2
+    no_process_left(config)
+
+
+def test_a_replay_into_a_recorder_whose_disk_fills_ends_both_with_exit_1(tmp_path, env, session):
+    from tests.nodes import session_config
+
+    first, ep = tmp_path / "first.mcap", free_endpoint()
+    assert ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(first), "--listen", ep, env=env).wait(180) == 0
+    out, ep2 = tmp_path / "second.mcap", free_endpoint()
+    rec = ulaop("record", "--session", session, "--out", str(out), "--listen", ep2, env=env, prefix=("prlimit", "--fsize=3000000"))
+    with SessionWatch(ep2, session) as watch:
+        watch.wait_alive({"recorder"})
+    rep = ulaop("replay", str(first), "--max", "--connect", ep2, env=env)
+    assert rec.wait(60) == 1
+    errors = error_lines(rec.stderr)
+    assert len(errors) == 1 and str(out) in errors[0] and "File too large" in errors[0], rec.stderr
+    assert rep.wait(120) == 1, rep.stderr  # it did not wait on a recorder that had failed, and says so
+    assert "recorder failed" in error_lines(rep.stderr)[0]
+    recording_reads(out, env)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import pytest
@@ -13,6 +12,7 @@ from acquisition.network import open_session
 from acquisition.node import Node
 from drivers.sim_backend import simulated_units
 from recordings import topics
+from tests.nodes import free_endpoint
 
 VOLUMES = 6
 
@@ -51,12 +51,6 @@ def test_the_commands_round_trip():
         parse_reply(b'{"ok": "yes"}')
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def _ask(z, control: DriverControl, key: str, data: bytes) -> dict:
     """Send a query; answer it from this thread, as the driver's streaming loop does."""
     replies = z.get(key, payload=data, timeout=5.0)
@@ -79,7 +73,7 @@ def test_a_driver_answers_a_bad_command_with_an_error_and_obeys_a_good_one(quick
         units[name].arm()
     for name in ("B", "A"):
         units[name].start()
-    with open_session([_free_endpoint()]) as z:
+    with open_session([free_endpoint()]) as z:
         node = Node(z, "control-test", "driver-A")
         control = DriverControl(node, units["A"], cfg.unit("A"), cfg.sequence, cfg.volumes, "stream")
         key = topics.control("control-test", "driver-A")

@@ -47,7 +47,9 @@ PROCESSING_FINISH_S = 600.0  # for the processing node's queued volumes and last
 FAILED_FINISH_S = 5.0  # after a failure, what a node still finishing gets before it is stopped
 GONE_SETTLE_S = 0.5  # well inside the 2 s in which a lost unit must be reported
 RECORDER_STALE_END_S = 30.0  # a recorder silent this long ends the session
-PEER_WAIT_S = 0.5  # for the links to other peers, before asking who is alive
+PEER_WAIT_S = 0.5  # for a first link to another peer, before asking who is alive
+PEER_SETTLE_S = 0.5  # then for gossip to link the peers it knows
+PEER_WAIT_MAX_S = 5.0
 LIVE_QUERY_S = 1.0
 OPTIONAL_NODES = ("processing", "view")  # their loss is reported, the session goes on
 
@@ -200,14 +202,32 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
 
 
 def _live_nodes(z: zenoh.Session, session: str) -> list[str]:
-    """The nodes of ``session`` alive on the network this session has joined."""
-    deadline = time.monotonic() + PEER_WAIT_S
-    while not list(z.info.peers_zid()) and time.monotonic() < deadline:
+    """The nodes of ``session`` alive on the network this session has joined.
+
+    Peers do not route for each other: a token is seen from the peer that holds it. So,
+    once a first peer is linked, wait for zenoh's gossip to link the others it knows
+    (until their number holds still for PEER_SETTLE_S)."""
+    t0 = time.monotonic()
+    while not list(z.info.peers_zid()) and time.monotonic() - t0 < PEER_WAIT_S:
         time.sleep(0.02)
-    names = set()
-    for reply in z.liveliness().get(topics.alive(session, "*", "*"), timeout=LIVE_QUERY_S):
-        if reply.ok is not None:
-            names.add(topics.alive_parts(reply.ok.key_expr)[0])
+    count, since = len(list(z.info.peers_zid())), time.monotonic()
+    while count and time.monotonic() - since < PEER_SETTLE_S and time.monotonic() - t0 < PEER_WAIT_MAX_S:
+        time.sleep(0.05)
+        now_count = len(list(z.info.peers_zid()))
+        if now_count != count:
+            count, since = now_count, time.monotonic()
+
+    def alive() -> set[str]:
+        replies = z.liveliness().get(topics.alive(session, "*", "*"), timeout=LIVE_QUERY_S)
+        return {topics.alive_parts(r.ok.key_expr)[0] for r in replies if r.ok is not None}
+
+    names = alive()
+    while names and time.monotonic() - t0 < PEER_WAIT_MAX_S:  # more peers may still be linking
+        time.sleep(PEER_SETTLE_S)
+        more = alive() | names
+        if more == names:
+            break
+        names = more
     return sorted(names)
 
 

@@ -248,13 +248,14 @@ def test_a_disk_filling_mid_session_warns_then_ends_the_recording_closed_and_ind
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
     with SessionWatch(ep, session) as watch:
         wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}") >= 2, 120, "the recorder to hold blocks")
-        # another program takes the disk: less than the reserve to close the file is left
+        # another program takes the disk: the reserve to close the file and 20 MB are left,
+        # seconds of this session's data
         free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
-        (small_disk / "filler").write_bytes(bytes(free - 40 * 2**20))
+        (small_disk / "filler").write_bytes(bytes(free - 64 * 2**20 - 20_000_000))
+        p.wait_for_line("disk_low", 60, stream="stderr")
     assert p.wait(120) == 1, p.stderr
     errors = error_lines(p.stderr)
     assert len(errors) == 1 and str(out) in errors[0] and "nearly full" in errors[0], p.stderr
-    assert "disk_low" in p.stderr
     assert not is_cut(out)  # ended while it could still be closed: indexed
     assert inspect(out).topics[topics.rf(session, "A")].messages >= 2
     no_process_left(config)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import socket
 import sys
 import threading
 import time
@@ -26,7 +27,8 @@ from recordings.storage import DiskSpaceError, check_fits, free_bytes
 BAD_INPUT, RUNTIME_FAILURE = 2, 1
 
 
-CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
+CONFIG_WAIT_S = 30.0
+_SIGNAL_SOCKETS: list = []  # see _until_signalled  # a live processing node waits this long for the session's config
 
 
 def _si(value: float, unit: str) -> str:
@@ -81,12 +83,27 @@ def cmd_demo(args) -> int:
 
 
 def _until_signalled() -> threading.Event:
-    """An event set by SIGINT or SIGTERM: nodes stop cleanly instead of dying mid-write."""
+    """An event set by SIGINT or SIGTERM: nodes stop cleanly instead of dying mid-write.
+
+    The event is set by a thread that the signal wakes (through ``signal.set_wakeup_fd``),
+    not by the handler: a handler runs between two bytecodes of the main thread, and
+    ``Event.set`` there deadlocks when the main thread was inside ``stop.wait`` holding
+    the event's lock (seen: a driver that never ended after its orchestrator died)."""
     from acquisition.parent_watch import tie_to_parent
 
     stop = threading.Event()
+    woken, wakeup = socket.socketpair()
+    wakeup.setblocking(False)
+    signal.set_wakeup_fd(wakeup.fileno(), warn_on_full_buffer=False)
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda *_: None)  # the wakeup byte does the work
+
+    def on_signal() -> None:
+        woken.recv(1)
+        stop.set()
+
+    threading.Thread(target=on_signal, name="signals", daemon=True).start()
+    _SIGNAL_SOCKETS[:] = [woken, wakeup]  # the process's wakeup fd: kept open while it runs
     tie_to_parent(stop)  # a node started by acquire ends with it
     return stop
 

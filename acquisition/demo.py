@@ -39,10 +39,8 @@ def run_demo(cfg: SessionConfig, config_path: Path, out: Path) -> int:
     recording = out / "session.mcap"
     recording.unlink(missing_ok=True)
     t = time.perf_counter()
-    code = run_acquire(config_path, cfg, recording, None)
+    run_acquire(config_path, cfg, recording, None)  # a failed session raises (exit 1, its error line)
     acquire_s = time.perf_counter() - t
-    if code != 0:
-        return code
     info = inspect(recording)
     pairs, mismatched = _check_pairs(cfg, recording)
     rf = [info.topics[topics.rf(cfg.name, u.name)] for u in cfg.units]

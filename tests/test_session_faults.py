@@ -146,27 +146,31 @@ def test_a_recorder_killed_mid_session_ends_acquire_and_loses_at_most_the_flush_
     recording_reads(out, env)
 
 
-@pytest.mark.parametrize("verb,node", [("driver", "driver-B"), ("record", "recorder"), ("process", "processing")])
-def test_a_node_stopped_and_continued_is_reported_stale_and_the_session_completes(tmp_path, env, session, monkeypatch, verb, node):
-    config = slow_config(tmp_path, session, volumes=28)
+def test_nodes_stopped_and_continued_are_reported_stale_and_the_session_completes(tmp_path, env, session, monkeypatch):
+    # one session, three hangs in turn: unit B's driver, the recorder, the processing node
+    volumes = 80
+    config = slow_config(tmp_path, session, volumes=volumes)
     config.write_text(config.read_text() + "\n[network]\nstale_s = 1.0\n")
     rendered(config, env, monkeypatch)
     out, ep = tmp_path / "stopped.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
+    hung = {"driver-B": f"driver {config} --unit B", "recorder": "record", "processing": "process"}
     with SessionWatch(ep, session) as watch:
         wait_until(lambda: watch.counter("driver-B", "blocks") >= 4, 120, "unit B to stream")
-        pid = node_pid(config, f"driver {config} --unit B" if verb == "driver" else verb)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(3.0)  # the hang itself: longer than stale_s, well inside zenoh's 10 s lease
-        os.kill(pid, signal.SIGCONT)
+        for node, verb in hung.items():
+            pid = node_pid(config, verb)
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(2.5)  # the hang itself: longer than stale_s, well inside zenoh's 10 s lease
+            os.kill(pid, signal.SIGCONT)
+            p.wait_for_line(f"{node}: speaking again", 30, stream="stderr")  # node_recovered
     assert p.wait(180) == 0, p.stderr
-    assert f"{node}: no status for" in p.stderr  # node_stale, as the operator sees it
     info = inspect(out)
     for u in "AB":
         t = info.topics[topics.rf(session, u)]
-        assert t.messages == 28 and t.lost == 0
-    stale = [e for e in events_of(out, session) if e["code"] == "node_stale"]
-    assert any(e["message"].startswith(node) for e in stale)
+        assert t.messages == volumes and t.lost == 0
+    stale = [e["message"] for e in events_of(out, session) if e["code"] == "node_stale"]
+    for node in hung:
+        assert any(m.startswith(f"{node}: no status for") for m in stale), (node, stale)
     a = [frame.decode(m.data).header["trigger_ns"] for m in iter_frames(out) if m.topic == topics.rf(session, "A")]
     b = [frame.decode(m.data).header["trigger_ns"] for m in iter_frames(out) if m.topic == topics.rf(session, "B")]
     assert a == b  # every volume's halves belong together

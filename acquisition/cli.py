@@ -27,8 +27,8 @@ from recordings.storage import DiskSpaceError, check_fits, free_bytes
 BAD_INPUT, RUNTIME_FAILURE = 2, 1
 
 
-CONFIG_WAIT_S = 30.0
-_SIGNAL_SOCKETS: list = []  # see _until_signalled  # a live processing node waits this long for the session's config
+CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
+_SIGNAL_SOCKETS: list = []  # see _until_signalled
 
 
 def _si(value: float, unit: str) -> str:

@@ -162,7 +162,7 @@ def cmd_replay(args) -> int:
     rate = None if args.max else args.rate
     if rate is not None and rate <= 0:
         raise UsageError(f"--rate {rate}: must be positive")
-    return run_replay(Path(args.file), rate, args.session, args.listen, args.connect, _until_signalled(), _security(args))
+    return run_replay(Path(args.file), rate, args.session, args.listen, args.connect, _until_signalled(), _security(args), args.raw)
 
 
 def cmd_info(args) -> int:
@@ -329,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     pace.add_argument("--rate", type=float, default=1.0, help="speed factor on the recorded timing (default 1)")
     pace.add_argument("--max", action="store_true", help="as fast as the consumers take it")
     s.add_argument("--session", help="publish under another session name")
+    s.add_argument("--raw", action="store_true", help="only the config, channel data and simulator truth, for reprocessing by a new processing node")
     _endpoints(s, run=False)  # a replay is of the recorded run
     s.set_defaults(run=cmd_replay)
 

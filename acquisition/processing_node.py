@@ -40,16 +40,22 @@ SUMMARY_VOLUMES = 20  # volumes listed per kind of problem in the closing summar
 
 
 def wait_for_config(z: zenoh.Session, session_name: str, timeout_s: float, stop: threading.Event) -> tuple[SessionConfig, str | None] | None:
-    """The live session's config and run, asked of its queryable until it answers."""
-    deadline = time.monotonic() + timeout_s
-    while not stop.is_set() and time.monotonic() < deadline:
-        data = query_config(z, session_name, 1.0)
-        if data is not None:
-            h = frame.decode(data).header
-            run = h.get("run")
-            return SessionConfig.from_dict(h["config"], source=f"{topics.config(session_name)} (config frame)"), run if isinstance(run, str) else None
-        stop.wait(0.2)
-    return None
+    """The live session's config and run, asked of its queryable until it answers. The
+    node's liveliness token (of no run yet) is up meanwhile, so a replay that starts
+    knows a processing node is coming and waits for its subscription to the channel data."""
+    token = z.liveliness().declare_token(topics.alive(session_name, "processing", None))
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            data = query_config(z, session_name, 1.0)
+            if data is not None:
+                h = frame.decode(data).header
+                run = h.get("run")
+                return SessionConfig.from_dict(h["config"], source=f"{topics.config(session_name)} (config frame)"), run if isinstance(run, str) else None
+            stop.wait(0.2)
+        return None
+    finally:
+        token.undeclare()
 
 
 def _is_int(x) -> bool:

@@ -1,7 +1,8 @@
 """``ulaop replay``: a recording back onto its zenoh keys, so no consumer can tell it from live.
 
 Frames are republished byte for byte on their recorded keys (``--session NEW`` moves them
-to another session's keys, rewriting only the header's session name). The recorded config
+to another session's keys, rewriting only the header's session name; ``--raw`` leaves out
+all but what the acquisition made, for reprocessing). The recorded config
 is served by a queryable from the start, as the master's driver does live, so a
 processing node that needs the config before it subscribes to the channel data has it
 before the first block is sent. At the end the replay, like a driver, stays until every
@@ -21,14 +22,15 @@ from acquisition.node import Node
 from acquisition.config import UNIT_NAMES
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
-from recordings.replay import frame_messages, paced, renamed
+from recordings.replay import acquired, frame_messages, paced, renamed
 
 NO_CONSUMER_LINGER_S = 2.0  # with no recorder or processing node alive, how long the last frames stay offered
 DELIVERY_TIMEOUT_S = 120.0
 SUBSCRIBER_WAIT_S = 30.0  # for a consumer to come up and its subscription to reach the new publisher (a node starting on a loaded host takes seconds)
 
 
-def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None) -> int:
+def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None, raw: bool = False) -> int:
+    """Replay ``path``; ``raw``: only what the acquisition made (``recordings.replay.acquired``)."""
     stop = stop or threading.Event()
     recorded, config, run = _session_config_and_run(path)
     session = new_session or recorded
@@ -48,8 +50,9 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
         node.state = "replaying"
         sent = 0
         last: dict[str, int] = {}  # the last seq sent of each data key, to wait for
+        messages = frame_messages(iter_frames(path))
         try:
-            for m in paced(frame_messages(iter_frames(path)), rate):
+            for m in paced(acquired(messages) if raw else messages, rate):
                 if stop.is_set():
                     break
                 key, data = m.topic, m.data
@@ -84,18 +87,43 @@ def _waited_for(key: str, session: str) -> bool:
 
 def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> None:
     """Until a consumer's subscription has reached us, what is sent reaches nobody: wait
-    (bounded) for a subscriber of any of the session's keys, or for a config query. One
-    that asked for the config first (a processing node) subscribes to the channel data
-    next: then wait for that too."""
+    (bounded) for a subscriber of any of the session's keys, or for a config query. A
+    processing node subscribes to the channel data only once it has the config (it holds
+    its liveliness token while it asks for it), and says so by a status "running": with
+    one about, wait for that too, whoever else (a viewer, a recorder) came first."""
     keys = [topics.config(session), *(topics.rf(session, u) for u in UNIT_NAMES), topics.volume(session, "bmode"), topics.motion(session), topics.loc(session), topics.event(session)]
-    deadline = time.monotonic() + SUBSCRIBER_WAIT_S
-    while time.monotonic() < deadline and not asked.is_set():
-        if any(node.wait_for_subscribers(k, 0.0) for k in keys):
+    running = threading.Event()
+
+    def on_status(sample) -> None:
+        try:
+            h = frame.decode(sample.payload.to_bytes()).header
+        except frame.FrameError:
             return
-        time.sleep(0.01)
-    if asked.is_set():
-        for unit in UNIT_NAMES:
-            node.wait_for_subscribers(topics.rf(session, unit), max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
+        if str(h.get("node")).startswith("processing") and h.get("state") == "running" and node.accepts(h):
+            running.set()
+
+    sub = node.z.declare_subscriber(topics.status(session, "*"), on_status)
+    try:
+        deadline = time.monotonic() + SUBSCRIBER_WAIT_S
+        while time.monotonic() < deadline and not asked.is_set():
+            if any(node.wait_for_subscribers(k, 0.0) for k in keys):
+                break
+            time.sleep(0.01)
+        if _processing_node_about(node, session):
+            running.wait(max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
+    finally:
+        sub.undeclare()
+
+
+def _processing_node_about(node: Node, session: str) -> bool:
+    """Whether a processing node of this run (or one still waiting for its config) holds
+    its liveliness token on the session."""
+    for reply in node.z.liveliness().get(topics.alive(session, "*", "*"), timeout=1.0):
+        if reply.ok is not None:
+            name, run = topics.alive_parts(reply.ok.key_expr)
+            if name.startswith("processing") and run in (None, node.run):
+                return True
+    return False
 
 
 def _session_config_and_run(path: Path) -> tuple[str, bytes | None, str | None]:

@@ -18,6 +18,13 @@ def frame_messages(messages: Iterable[RecordedFrame]) -> Iterator[RecordedFrame]
     return (m for m in messages if m.message_encoding == topics.FRAME_ENCODING)
 
 
+def acquired(messages: Iterable[RecordedFrame]) -> Iterator[RecordedFrame]:
+    """Only the config, channel data and simulator truth: for reprocessing, where the
+    recorded volumes, motion, localizations, status and events would mix with the new
+    processing node's own on the same keys."""
+    return (m for m in messages if topics.is_acquired(m.topic))
+
+
 def paced(messages: Iterable[RecordedFrame], rate: float | None, clock=time.monotonic, sleep=time.sleep) -> Iterator[RecordedFrame]:
     """Yield each message when it is due: at its log time's offset from the first, divided
     by ``rate`` (2.0 = twice as fast). ``rate=None`` yields as fast as the consumer takes

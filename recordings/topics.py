@@ -45,6 +45,16 @@ def control(s: str, node: str) -> str:
     return f"{PREFIX}/{s}/control/{node}"
 
 
+ACQUIRED = ("config", "rf", "truth")  # what the acquisition makes; everything else is derived or per node
+
+
+def is_acquired(topic: str) -> bool:
+    """Whether ``topic`` carries what the acquisition made (config, channel data,
+    simulator truth) rather than processing output, a node's status or an event."""
+    parts = topic.split("/")
+    return len(parts) >= 3 and parts[0] == PREFIX and parts[2] in ACQUIRED
+
+
 def everything(s: str) -> str:
     """The key expression a recorder subscribes to."""
     return f"{PREFIX}/{s}/**"

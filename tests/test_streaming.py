@@ -106,6 +106,15 @@ def test_replay_keeps_the_recorded_timing(tmp_path, env):
     assert seen == pytest.approx([0.0, 0.25, 0.75])
 
 
+def test_a_raw_replay_keeps_only_what_the_acquisition_made():
+    from recordings.replay import acquired
+
+    kept = {topics.config("s"), topics.rf("s", "A"), topics.rf("s", "B"), topics.truth("s")}
+    derived = {topics.volume("s", "bmode"), topics.motion("s"), topics.loc("s"), topics.status("s", "driver-A"), topics.event("s"), "other/s/rf/A"}
+    msgs = [type("M", (), {"topic": t})() for t in sorted(kept | derived)]
+    assert {m.topic for m in acquired(msgs)} == kept
+
+
 def test_recorder_killed_mid_session_leaves_a_readable_prefix_and_repair_mends_it(tmp_path, env, session):
     cfg_path = slow_config(tmp_path, session, prf_hz=30.0, volumes=12)
     out = tmp_path / "cut.mcap"
@@ -297,15 +306,27 @@ def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_pat
     assert "live" in stdout and "skipped" in stdout
 
 
-def test_processing_node_on_a_replayed_session_gets_its_config_from_the_session(tmp_path, env, session):
+def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_replay_for(tmp_path, env, session):
     rec = acquire(tmp_path, session, env)
     ep = free_endpoint()
-    node = ulaop("process", "--session", session, "--listen", ep, env=env)
+    node = ulaop("process", "--session", session, "--listen", ep, env=env)  # waits for a config
+    out = tmp_path / "reprocessed.mcap"
+    recorder = ulaop("record", "--session", session, "--out", str(out), "--connect", ep, env=env)
     with SessionWatch(ep, session) as watch:
-        rep = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
+        watch.wait_alive({"recorder"})
+        rep = ulaop("replay", str(rec), "--raw", "--rate", "1", "--connect", ep, env=env)
         assert rep.wait(timeout=120) == 0, rep.stderr
+        # --raw: the recorded processing node's status is not replayed, so this is the new node's
         wait_until(lambda: watch.counter("processing", "assembled") >= 6, 60, "the processing node to pair all 6 volumes")
     node.send_signal(signal.SIGINT)
     stdout, stderr = node.communicate(timeout=120)
     assert node.returncode == 0, stderr
     assert "of 6 volumes processed" in stdout  # every volume paired, processed or skipped
+    recorder.send_signal(signal.SIGINT)
+    assert recorder.wait(timeout=60) == 0, recorder.stderr
+    processed = int(re.search(r"(\d+) of 6 volumes processed", stdout).group(1))
+    info = inspect(out)
+    assert info.lost == 0  # one node's status and volumes on each key, not two interleaved
+    assert info.topics[topics.volume(session, "bmode")].messages == processed > 0
+    assert info.topics[topics.rf(session, "A")].messages == 6
+    assert topics.status(session, "acquire") not in info.topics  # the recorded nodes' status stayed in the recording

@@ -34,7 +34,7 @@ from acquisition.config import SessionConfig, expected_recording_bytes
 from acquisition.errors import RunFailure, UsageError
 from acquisition.messages import new_run_id
 from acquisition.network import open_session, reachable
-from acquisition.node import Node
+from acquisition.node import HELD_SEQ, Node
 from acquisition.parent_watch import child_env
 from acquisition.progress import Progress
 from acquisition.realign import Realigner
@@ -47,6 +47,7 @@ PROCESSING_FINISH_S = 600.0  # for the processing node's queued volumes and last
 FAILED_FINISH_S = 5.0  # after a failure, what a node still finishing gets before it is stopped
 GONE_SETTLE_S = 0.5  # well inside the 2 s in which a lost unit must be reported
 RECORDER_STALE_END_S = 30.0  # a recorder silent this long ends the session
+RECORDER_QUIET_S = 3.0  # at the end, a recorder taking nothing new this long is done
 PEER_WAIT_S = 0.5  # for a first link to another peer, before asking who is alive
 PEER_SETTLE_S = 0.5  # then for gossip to link the peers it knows
 PEER_WAIT_MAX_S = 5.0
@@ -166,14 +167,18 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
         sync = default_sync_path(cfg, run)
         try:
             rec_args = ["record", "--session", cfg.name, "--out", str(out), "--compression", cfg.recording.compression, "--flush-interval", str(cfg.recording.flush_interval_s)]
+            # The consumers start together (each waits for the recorder before its first
+            # status); the drivers once they are all up, the processing node subscribed.
             children.spawn("recorder", common + rec_args + endpoints)
+            if view_port is not None:
+                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port)] + endpoints)
+            if cfg.processing.enabled:
+                children.spawn("processing", common + ["process", "--config", str(config_path)] + endpoints)
             failure = _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs, "the recorder")
             if failure is None and view_port is not None:
-                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port)] + endpoints)
                 failure = _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S, procs, "the live view")
             if failure is None and cfg.processing.enabled:
-                children.spawn("processing", common + ["process", "--config", str(config_path)] + endpoints)
-                failure = _wait_for(lambda: "processing" in watch.alive, STARTUP_TIMEOUT_S, procs, "the processing node")
+                failure = _wait_for(lambda: "processing" in watch.alive and watch.state("processing") is not None, STARTUP_TIMEOUT_S, procs, "the processing node")
             if failure is None:
                 reset_shared(sync)
                 for u in sorted(cfg.units, key=lambda u: u.is_master):  # the slave first
@@ -189,7 +194,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             _stop_drivers(procs)
             _finish_processing(node, procs.get("processing"), watch, complete)
             _finish_view(procs.get("view"))  # before the recorder's finish, which waits for the session to fall quiet
-            _finish_recorder(procs.get("recorder"), watch)
+            _finish_recorder(procs.get("recorder"), watch, node)
             children.kill_all()
             for s in subs:
                 s.undeclare()
@@ -284,7 +289,7 @@ def _wait_for(cond, timeout_s: float, procs: dict, what: str) -> tuple[str, str]
             return None
         for name, p in procs.items():
             if p.poll() is not None:
-                return "startup", f"{what} did not start: {name} exited with code {p.returncode}"
+                return "startup", f"{name} exited with code {p.returncode} while the session waited for {what} to start"
         time.sleep(0.02)
     return "startup", f"{what} did not start within {timeout_s:g} s"
 
@@ -420,23 +425,31 @@ def _finish_view(proc: subprocess.Popen | None) -> None:
             pass  # killed with the rest
 
 
-def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch) -> None:
-    """Let the recorder take in what the drivers sent, then close its file."""
+def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch, node: Node) -> None:
+    """Let the recorder take in what the drivers sent, then close its file.
+
+    The drivers and the processing node left only once the recorder held their data
+    (section 9.4); what may still be on its way is their last status, and this node's.
+    So the file is complete when the recorder's ``held_seq`` of every node's status key
+    has reached the last ``seq`` seen (or sent) there."""
     if proc is None or proc.poll() is not None:
         return
     sent = _blocks_sent(watch)
+    last = {topics.status(node.session_name, n): h["seq"] for n, h in list(watch.status.items()) if n != "recorder" and isinstance(h.get("seq"), int)}
+    last.update(node.last_sent([topics.status(node.session_name, node.name)]))
     deadline = time.monotonic() + DRAIN_TIMEOUT_S
-    last, steady_since = -1, time.monotonic()
+    frames, steady_since = -1, time.monotonic()
     while time.monotonic() < deadline and proc.poll() is None:
-        frames = watch.counter("recorder", "frames")
-        if frames != last:
-            last, steady_since = frames, time.monotonic()
-        # caught up: every rf block in, nothing queued, and quiet for a status period
-        if watch.counter("recorder", "backlog_frames") == 0 and "recorder" in watch.status and frames >= sent and time.monotonic() - steady_since > 1.5:
+        if watch.counter("recorder", "frames") != frames:
+            frames, steady_since = watch.counter("recorder", "frames"), time.monotonic()
+        held = all(watch.counter("recorder", HELD_SEQ + k) >= seq for k, seq in last.items())
+        caught_up = watch.counter("recorder", "backlog_frames") == 0 and frames >= sent
+        # a status the recorder never got (sent before its subscription reached the node) must not hold us
+        if caught_up and (held or time.monotonic() - steady_since > RECORDER_QUIET_S):
             break
         if time.monotonic() - watch.heard.get("recorder", 0.0) > RECORDER_STALE_END_S:
             break  # hung: it gets the signal, then is killed
-        time.sleep(0.1)
+        time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     try:
         proc.wait(timeout=60)

@@ -63,9 +63,13 @@ def session_config(directory: Path, session: str, base: str = "quick", *, edits:
     return path
 
 
-def slow_config(directory: Path, session: str, prf_hz: float = 20.0, volumes: int = 12) -> Path:
-    """quick.toml at a low PRF in real time: a session that lasts seconds, to act in."""
+def slow_config(directory: Path, session: str, prf_hz: float = 20.0, volumes: int = 12, processing: bool = True) -> Path:
+    """quick.toml at a low PRF in real time: a session that lasts seconds, to act in
+    (without a processing node where ``processing`` is false: one that is not under test
+    only takes CPU from the nodes that are)."""
     edits = {"prf_hz = 3000.0": f"prf_hz = {prf_hz}", 'pacing = "fast"': 'pacing = "realtime"', "volumes = 6": f"volumes = {volumes}"}
+    if not processing:
+        edits["[processing]\n"] = "[processing]\nenabled = false\n"
     return session_config(directory, session, edits=edits, filename="slow.toml")
 
 

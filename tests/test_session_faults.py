@@ -104,7 +104,7 @@ def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, en
 
 
 def test_a_file_size_limit_mid_session_ends_acquire_with_one_error_line_and_a_readable_file(tmp_path, env, session, monkeypatch):
-    config = slow_config(tmp_path, session, volumes=40)  # 10 s, 1.6 MB a volume
+    config = slow_config(tmp_path, session, processing=False, volumes=40)  # 10 s, 1.6 MB a volume
     rendered(config, env, monkeypatch)
     out = tmp_path / "full.mcap"
     limit = 6_000_000
@@ -124,7 +124,7 @@ def test_a_file_size_limit_mid_session_ends_acquire_with_one_error_line_and_a_re
 
 
 def test_a_recorder_killed_mid_session_ends_acquire_and_loses_at_most_the_flush_interval(tmp_path, env, session, monkeypatch):
-    config = slow_config(tmp_path, session, volumes=60)
+    config = slow_config(tmp_path, session, processing=False, volumes=60)
     rendered(config, env, monkeypatch)
     out, ep = tmp_path / "killed.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
@@ -193,7 +193,7 @@ def test_killing_acquire_leaves_no_node_running_and_the_recording_closed(tmp_pat
 
 
 def test_a_second_acquire_of_a_running_session_is_refused_and_the_first_goes_on(tmp_path, env, session, monkeypatch):
-    config = slow_config(tmp_path, session, volumes=24)
+    config = slow_config(tmp_path, session, processing=False, volumes=24)
     rendered(config, env, monkeypatch)
     ep = free_endpoint()
     first = ulaop("acquire", str(config), "--out", str(tmp_path / "first.mcap"), "--listen", ep, env=env)
@@ -246,7 +246,7 @@ def small_disk(tmp_path):
 
 
 def test_a_disk_filling_mid_session_warns_then_ends_the_recording_closed_and_indexed(tmp_path, env, session, monkeypatch, small_disk):
-    config = slow_config(tmp_path, session, volumes=24)  # 39 MB: fits, with the 64 MiB reserve
+    config = slow_config(tmp_path, session, processing=False, volumes=24)  # 39 MB: fits, with the 64 MiB reserve
     rendered(config, env, monkeypatch)
     out, ep = small_disk / "session.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)

@@ -158,7 +158,7 @@ def pid_of(pattern: str) -> int | None:
 
 
 def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(tmp_path, env, session):
-    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=24)
+    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, processing=False, volumes=24)
     out = tmp_path / "lost.mcap"
     ep = free_endpoint()
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", ep, env=env)
@@ -245,7 +245,7 @@ def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path
 
 
 def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env, session):
-    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=80)  # 20 s: the Ctrl-C lands mid-session even on a loaded machine
+    cfg_path = slow_config(tmp_path, session, prf_hz=20.0, processing=False, volumes=80)  # 20 s: the Ctrl-C lands mid-session even on a loaded machine
     out = tmp_path / "interrupted.mcap"
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", free_endpoint(), env=env)
     wait_until(lambda: out.exists() and out.stat().st_size > 1_000_000, 120, f"{out} to grow past 1 MB", interval_s=0.1)

@@ -89,8 +89,10 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
     """Until a consumer's subscription has reached us, what is sent reaches nobody: wait
     (bounded) for a subscriber of any of the session's keys, or for a config query. A
     processing node subscribes to the channel data only once it has the config (it holds
-    its liveliness token while it asks for it), and says so by a status "running": with
-    one about, wait for that too, whoever else (a viewer, a recorder) came first."""
+    its liveliness token while it asks for it): with one about, wait for that too, whoever
+    else (a viewer, a recorder) came first. Its status "running" says so; with no recorder
+    about (which waits for one first), a subscription to the rf keys does too, since a
+    recorder's is the only other one."""
     keys = [topics.config(session), *(topics.rf(session, u) for u in UNIT_NAMES), topics.volume(session, "bmode"), topics.motion(session), topics.loc(session), topics.event(session)]
     running = threading.Event()
 
@@ -109,21 +111,28 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
             if any(node.wait_for_subscribers(k, 0.0) for k in keys):
                 break
             time.sleep(0.01)
-        if _processing_node_about(node, session):
-            running.wait(max(0.0, deadline + SUBSCRIBER_WAIT_S - time.monotonic()))
+        about = _nodes_about(node, session)
+        if any(n.startswith("processing") for n in about):
+            rf_is_processing = not any(n.startswith("recorder") for n in about)
+            rf_keys = [topics.rf(session, u) for u in UNIT_NAMES]
+            end = deadline + SUBSCRIBER_WAIT_S
+            while time.monotonic() < end and not running.wait(0.01):
+                if rf_is_processing and all(node.wait_for_subscribers(k, 0.0) for k in rf_keys):
+                    break
     finally:
         sub.undeclare()
 
 
-def _processing_node_about(node: Node, session: str) -> bool:
-    """Whether a processing node of this run (or one still waiting for its config) holds
-    its liveliness token on the session."""
+def _nodes_about(node: Node, session: str) -> set[str]:
+    """The nodes of this run (or not bound to one yet: a processing node waiting for its
+    config) whose liveliness token is on the session."""
+    names = set()
     for reply in node.z.liveliness().get(topics.alive(session, "*", "*"), timeout=1.0):
         if reply.ok is not None:
             name, run = topics.alive_parts(reply.ok.key_expr)
-            if name.startswith("processing") and run in (None, node.run):
-                return True
-    return False
+            if run in (None, node.run):
+                names.add(name)
+    return names
 
 
 def _session_config_and_run(path: Path) -> tuple[str, bytes | None, str | None]:

@@ -306,14 +306,17 @@ def test_live_processing_node_adds_results_and_accounts_for_every_volume(tmp_pat
     assert "live" in stdout and "skipped" in stdout
 
 
-def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_replay_for(tmp_path, env, session):
+@pytest.mark.parametrize("recorded", [True, False], ids=["with-recorder", "alone"])
+def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_replay_for(tmp_path, env, session, recorded):
     rec = acquire(tmp_path, session, env)
     ep = free_endpoint()
     node = ulaop("process", "--session", session, "--listen", ep, env=env)  # waits for a config
     out = tmp_path / "reprocessed.mcap"
-    recorder = ulaop("record", "--session", session, "--out", str(out), "--connect", ep, env=env)
-    with SessionWatch(ep, session) as watch:
-        watch.wait_alive({"recorder"})
+    if recorded:
+        recorder = ulaop("record", "--session", session, "--out", str(out), "--connect", ep, env=env)
+    with SessionWatch(ep, session) as watch:  # its subscription alone must not start the replay
+        if recorded:
+            watch.wait_alive({"recorder"})
         rep = ulaop("replay", str(rec), "--raw", "--rate", "1", "--connect", ep, env=env)
         assert rep.wait(timeout=120) == 0, rep.stderr
         # --raw: the recorded processing node's status is not replayed, so this is the new node's
@@ -322,6 +325,8 @@ def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_r
     stdout, stderr = node.communicate(timeout=120)
     assert node.returncode == 0, stderr
     assert "of 6 volumes processed" in stdout  # every volume paired, processed or skipped
+    if not recorded:
+        return
     recorder.send_signal(signal.SIGINT)
     assert recorder.wait(timeout=60) == 0, recorder.stderr
     processed = int(re.search(r"(\d+) of 6 volumes processed", stdout).group(1))

@@ -647,6 +647,9 @@ def test_a_held_master_fires_the_rest_of_its_volume_then_nothing_until_resumed(m
 
 
 def test_after_a_realtime_hold_the_triggers_carry_the_pause(make_units, cfg, rendered):
+    # 6 volumes at 60 Hz last 0.5 s: at the quick 3000 Hz (10 ms) a loaded machine can
+    # reach hold() after the last volume, and there is no boundary left to look at
+    cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, prf_hz=60.0))
     master, _ = master_slave(cfg)
     n_tx, pri_ns = cfg.sequence.n_tx, 1e9 / cfg.sequence.prf_hz
     units = start_session(make_units, cfg, rendered, pacing="realtime")

@@ -1,10 +1,16 @@
 """``ulaop record``: every frame of a session into MCAP (SPEC section 6).
 
-Receiving and writing are decoupled by a bounded queue (by count and by bytes): when the
-disk cannot keep up the queue fills, the zenoh subscriber's FIFO fills behind it, and the
-publishers' BLOCK congestion control slows the sources. Nothing is dropped and memory
-stays bounded; the backlog shows in ``status`` and a warning ``event`` says when the
-recorder falls behind.
+Receiving and writing are decoupled by a queue bounded by bytes: when the disk cannot
+keep up the queue fills, zenoh's callback blocks on it, and the publishers' BLOCK
+congestion control slows the sources. Nothing is dropped and memory stays bounded; the
+backlog shows in ``status`` and a warning ``event`` says when the recorder falls behind.
+
+Each sample is copied out of zenoh in its callback, never held in a zenoh FIFO: a large
+frame arrives in the publisher's shared memory, which zenoh's watchdog hands back to the
+publisher once this process has not confirmed it for about 100 ms. A recorder held up
+longer than that (stopped, swapped out, starved of CPU) with samples queued inside zenoh
+would read them after the publisher had written later frames into them: duplicated,
+missing or torn frames (seen under SIGSTOP, docs/troubleshooting.md).
 
 What reaches the file, and what does not:
 
@@ -43,7 +49,6 @@ from recordings.mcap_io import FrameWriter
 from recordings.storage import DiskSignal, DiskWatch
 from recordings.viz import write_views
 
-ZENOH_FIFO = 64  # samples queued inside zenoh before it pushes back on the publishers
 QUEUE_BYTES = 512 * 2**20  # the writer's queue holds at most this much
 BEHIND_WARNING = 0.75  # an event when the queue is this full
 FLUSH_INTERVAL_S = 1.0
@@ -61,7 +66,7 @@ class RecorderStats:
     frames: Counter = field(default_factory=Counter)  # per topic
     bytes: int = 0
     max_backlog_bytes: int = 0
-    last_seq: dict[str, int] = field(default_factory=dict)  # per topic, the last written
+    last_seq: dict[str, int] = field(default_factory=dict)  # per topic, the highest written
 
 
 class _ByteBoundedQueue:
@@ -130,11 +135,10 @@ class Recorder:
         self._unflushed = 0  # messages since the last flush
         self._flushed_at = time.monotonic()
         # Remote origin only: with a local subscriber on its own keys, the recorder's own
-        # status put would wait on its own full FIFO, which it cannot drain (deadlock).
-        self._sub = z.declare_subscriber(topics.everything(session_name), zenoh.handlers.FifoChannel(ZENOH_FIFO), allowed_origin=zenoh.Locality.REMOTE)
-        self._samples = self._sub.handler  # received on apart from the subscriber, which stop() undeclares
+        # status put would wait in its own callback on its own full queue (deadlock).
+        self._rx_lock = threading.Lock()  # held by the callback: stop() waits for one in flight
         self._subscribed = True
-        self._rx = self.node.thread(self._receive, "recorder-rx")
+        self._sub = z.declare_subscriber(topics.everything(session_name), self._receive, allowed_origin=zenoh.Locality.REMOTE)
         self._wx = self.node.thread(self._write, "recorder-writer")
         self._fetch_config(z)
         self.node.state = "recording"
@@ -143,15 +147,16 @@ class Recorder:
     def failed(self) -> threading.Event:
         return self.node.failed
 
-    # -- receive: zenoh -> queue
-    def _receive(self) -> None:
-        while True:
-            try:
-                sample = self._samples.recv()  # blocks; raises once the subscriber is undeclared
-            except zenoh.ZError:
+    # -- receive: zenoh -> queue, in zenoh's thread (see the module docstring for why)
+    def _receive(self, sample: zenoh.Sample) -> None:
+        with self._rx_lock:
+            if not self._subscribed:
                 return
-            data = sample.payload.to_bytes()  # the one copy: zenoh offers no zero-copy receive
-            self._queue.put((str(sample.key_expr), time.time_ns(), data), len(data))
+            try:
+                data = sample.payload.to_bytes()  # out of shared memory at once; the one copy
+                self._queue.put((str(sample.key_expr), time.time_ns(), data), len(data))
+            except BaseException as exc:  # noqa: BLE001 - zenoh would only log it
+                self.node.fail("node_error", f"{self.node.name}: receiving failed: {type(exc).__name__}: {exc}")
 
     # -- write: queue -> MCAP
     def _write(self) -> None:
@@ -234,9 +239,12 @@ class Recorder:
         if seq > expected:
             self.node.counters["lost"] += seq - expected  # a gap in seq is a loss (SPEC section 4)
             self.node.report("warning", "frames_lost", key, f"{key}: {seq - expected} frame(s) missing before seq {seq}")
+        elif seq < expected:  # a publisher's seq only grows: this frame is repeated or out of place
+            self.node.counters["out_of_order"] += 1
+            self.node.report("warning", "frames_out_of_order", key, f"{key}: seq {seq} after seq {expected - 1}")
         self._next_seq[stream] = max(expected, seq + 1)
-        self.node.counters[HELD_SEQ + key] = seq  # publishers wait on it before they leave
-        self.stats.last_seq[key] = seq
+        self.node.counters[HELD_SEQ + key] = self._next_seq[stream] - 1  # publishers wait on it before they leave
+        self.stats.last_seq[key] = self._next_seq[stream] - 1
         self.stats.frames[key] += 1
         self.stats.bytes += size
 
@@ -330,7 +338,8 @@ class Recorder:
     def stop(self) -> None:
         """Drain what was received, close the file (a valid, indexed MCAP)."""
         self._unsubscribe()
-        self._rx.join()
+        with self._rx_lock:  # a callback still in flight has queued its frame
+            pass
         self._stop.set()
         self._wx.join()
         self.node.flush_reports(everything=True)  # the counts held back, into the file too

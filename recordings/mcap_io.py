@@ -553,6 +553,7 @@ class TopicInfo:
     kind : the frame kind of the topic's first readable header; None for non-frame topics.
     bytes : message data bytes (uncompressed).
     lost : frames missing by their ``seq`` (SPEC section 4: per key from 0, +1 per frame).
+    duplicated : frames whose ``seq`` an earlier frame of the key already had.
     bad_frames : frames that :func:`recordings.frame.decode` rejects; ``bad_reasons``
         counts them by ``FrameError.reason`` ("crc", "header", ...).
     """
@@ -565,6 +566,7 @@ class TopicInfo:
     first_log_ns: int | None = None
     last_log_ns: int | None = None
     lost: int = 0
+    duplicated: int = 0
     bad_frames: int = 0
     bad_reasons: dict[str, int] = field(default_factory=dict)
 
@@ -616,6 +618,10 @@ class RecordingInfo:
     @property
     def lost(self) -> int:
         return sum(t.lost for t in self.topics.values())
+
+    @property
+    def duplicated(self) -> int:
+        return sum(t.duplicated for t in self.topics.values())
 
     @property
     def bad_frames(self) -> int:
@@ -680,7 +686,10 @@ def inspect(path) -> RecordingInfo:
             header = peek_header(message.data)  # the header is sound, only the payload is not
         if info.kind is None:
             info.kind = header["kind"]
-        seqs.setdefault(_seq_key(message.topic, header), set()).add(header["seq"])
+        seen = seqs.setdefault(_seq_key(message.topic, header), set())
+        if header["seq"] in seen:
+            info.duplicated += 1
+        seen.add(header["seq"])
         if config is None and header["kind"] == "config":
             config, source = _config_of(header["config"]), "config frame"
     for key, seen in seqs.items():
@@ -738,14 +747,15 @@ def format_info(info: RecordingInfo) -> str:
             f"{t.topic:<{width}}  {t.kind or '-':<7} {t.messages:>8} {t.lost:>6} {t.bad_frames:>5} "
             f"{t.bytes / 1e6:>10.2f} {rate:>8}"
         )
-    if info.lost or info.bad_frames:
+    if info.lost or info.duplicated or info.bad_frames:
         losses = [f"{t.topic}: {t.lost} lost" for t in info.topics.values() if t.lost]
+        losses += [f"{t.topic}: {t.duplicated} duplicated" for t in info.topics.values() if t.duplicated]
         losses += [
             f"{t.topic}: {t.bad_frames} bad ({', '.join(f'{r} {n}' for r, n in sorted(t.bad_reasons.items()))})"
             for t in info.topics.values()
             if t.bad_frames
         ]
-        lines.append(f"losses: {info.lost} frames lost, {info.bad_frames} bad; " + "; ".join(losses))
+        lines.append(f"losses: {info.lost} frames lost, {info.duplicated} duplicated, {info.bad_frames} bad; " + "; ".join(losses))
     else:
         lines.append("losses: none")
     if info.cut:

@@ -141,6 +141,24 @@ def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
     assert rec.node.counters["other_run"] == 1
 
 
+def test_a_repeated_or_reordered_seq_is_recorded_counted_and_reported(zsession, tmp_path):
+    # a publisher's seq only grows; a frame below it is a duplicate (e.g. a shared-memory
+    # buffer a stalled consumer read after its publisher had reused it)
+    rec = Recorder(zsession, S, tmp_path / "r.mcap")
+    for seq in (0, 1, 3, 1, 4):
+        key, data = good_event(seq)
+        rec.take(key, time.time_ns(), data)
+    rec.stop()
+    assert (rec.node.counters["lost"], rec.node.counters["out_of_order"]) == (1, 1)
+    assert rec.node.counters[f"held_seq:{topics.event(S)}"] == 4
+    headers = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
+    assert [h["seq"] for h in headers if h["node"] == "tester"] == [0, 1, 3, 1, 4]
+    (report,) = [h for h in headers if h["code"] == "frames_out_of_order"]
+    assert report["message"] == f"{topics.event(S)}: seq 1 after seq 3"
+    t = inspect(tmp_path / "r.mcap").topics[topics.event(S)]
+    assert (t.lost, t.duplicated) == (1, 1)
+
+
 @pytest.fixture(scope="module")
 def processing(zsession):
     node = ProcessingNode(zsession, QUICK)
@@ -215,11 +233,12 @@ def fuzz_recorder(zsession, tmp_path_factory):
 @given(item=codec_valid_frames())
 def test_no_codec_valid_frame_raises_out_of_the_recorder(fuzz_recorder, item):
     key, data = item
-    fuzz_recorder.take(key, time.time_ns(), data)
+    before = fuzz_recorder.stats.frames[key]
     h = frame.decode(data).header
     accepted = not isinstance(h.get("run"), str) or fuzz_recorder.node.run in (None, h["run"])
+    fuzz_recorder.take(key, time.time_ns(), data)
     if accepted and h["kind"] != "config" and key != topics.event(S):  # (a config may repeat; the recorder adds its own events)
-        assert fuzz_recorder.stats.last_seq[key] == h["seq"]  # written, whatever its fields
+        assert fuzz_recorder.stats.frames[key] == before + 1  # written, whatever its fields
     assert not fuzz_recorder.failed.is_set()
 
 

@@ -167,7 +167,7 @@ def test_nodes_stopped_and_continued_are_reported_stale_and_the_session_complete
     info = inspect(out)
     for u in "AB":
         t = info.topics[topics.rf(session, u)]
-        assert t.messages == volumes and t.lost == 0
+        assert (t.messages, t.lost, t.duplicated) == (volumes, 0, 0)  # none overwritten in shared memory while the recorder was stopped
     stale = [e["message"] for e in events_of(out, session) if e["code"] == "node_stale"]
     for node in hung:
         assert any(m.startswith(f"{node}: no status for") for m in stale), (node, stale)

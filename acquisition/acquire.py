@@ -34,7 +34,7 @@ from acquisition.config import SessionConfig, expected_recording_bytes
 from acquisition.errors import RunFailure, UsageError
 from acquisition.messages import new_run_id
 from acquisition.network import open_session, reachable
-from acquisition.node import HELD_SEQ, Node
+from acquisition.node import HELD_SEQ, Node, live_nodes
 from acquisition.parent_watch import child_env
 from acquisition.progress import Progress
 from acquisition.realign import Realigner
@@ -223,8 +223,7 @@ def _live_nodes(z: zenoh.Session, session: str) -> list[str]:
             count, since = now_count, time.monotonic()
 
     def alive() -> set[str]:
-        replies = z.liveliness().get(topics.alive(session, "*", "*"), timeout=LIVE_QUERY_S)
-        return {topics.alive_parts(r.ok.key_expr)[0] for r in replies if r.ok is not None}
+        return {name for name, _ in live_nodes(z, session, LIVE_QUERY_S)}
 
     names = alive()
     while names and time.monotonic() - t0 < PEER_WAIT_MAX_S:  # more peers may still be linking

@@ -47,6 +47,13 @@ def query_config(z: zenoh.Session, session_name: str, timeout_s: float) -> bytes
     return None
 
 
+def live_nodes(z: zenoh.Session, session_name: str, timeout_s: float = 1.0) -> set[tuple[str, str | None]]:
+    """(node, run) of every liveliness token up on the session now; run None for a node
+    not bound to a run yet (a processing node waiting for its config)."""
+    replies = z.liveliness().get(topics.alive(session_name), timeout=timeout_s)
+    return {topics.alive_parts(r.ok.key_expr) for r in replies if r.ok is not None}
+
+
 class NodeFailed(RunFailure):
     """A node ended on a run-time failure (a storage fault, a thread's unexpected error)."""
 

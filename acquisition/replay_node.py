@@ -18,7 +18,7 @@ from pathlib import Path
 
 from acquisition.errors import RunFailure
 from acquisition.network import open_session
-from acquisition.node import Node
+from acquisition.node import Node, live_nodes
 from acquisition.config import UNIT_NAMES
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
@@ -126,13 +126,7 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
 def _nodes_about(node: Node, session: str) -> set[str]:
     """The nodes of this run (or not bound to one yet: a processing node waiting for its
     config) whose liveliness token is on the session."""
-    names = set()
-    for reply in node.z.liveliness().get(topics.alive(session, "*", "*"), timeout=1.0):
-        if reply.ok is not None:
-            name, run = topics.alive_parts(reply.ok.key_expr)
-            if run in (None, node.run):
-                names.add(name)
-    return names
+    return {name for name, run in live_nodes(node.z, session) if run in (None, node.run)}
 
 
 def _session_config_and_run(path: Path) -> tuple[str, bytes | None, str | None]:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from acquisition.config import builtin_config_path
 from acquisition.network import open_session
+from acquisition.node import live_nodes
 from recordings import frame, topics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -228,8 +229,7 @@ class SessionWatch:
 
     def alive(self) -> set[str]:
         """The nodes of the session whose liveliness token is up now."""
-        replies = self.z.liveliness().get(topics.alive(self.session, "*"), timeout=1.0)
-        return {str(r.ok.key_expr).split("/alive/", 1)[1].split("/")[0] for r in replies if r.ok is not None}
+        return {name for name, _ in live_nodes(self.z, self.session)}
 
     def wait_alive(self, nodes: set[str], timeout_s: float = 60.0) -> None:
         wait_until(lambda: nodes <= self.alive(), timeout_s, f"{sorted(nodes)} of session {self.session!r} to be up")

@@ -6,6 +6,15 @@ hub), else on an ephemeral loopback port. zenoh's gossip then joins the peers di
 the hub may leave before the others. ``--listen`` / ``--connect`` (or ``[network]``) give
 the endpoints of a multi-host setup instead.
 
+Large payloads (channel data, volumes) between processes of one host go through shared
+memory that the publishing process allocates itself (:class:`SharedMemory`), never through
+zenoh's implicit "transport optimization", which is turned off: that path hands a buffer
+back to its publisher once the receiving process has not confirmed it for about 100 ms,
+so a consumer stopped or starved that long read later frames in place of the ones it was
+sent (duplicated, missing and torn frames, reproduced with SIGSTOP). A buffer of an
+explicit pool is reused only when every process holding it has let it go (or died), so a
+stalled consumer holds its publisher back instead, as BLOCK congestion control does.
+
 A multi-host setup should also set ``[network]``'s security (``--network FILE`` for nodes
 without a session config): zenoh user/password authentication (a peer without a valid
 user and password is refused at the link, so it can neither subscribe nor query) and TLS
@@ -15,14 +24,19 @@ on ``tls/...`` endpoints, with the lab's CA and each host's certificate.
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
 import zenoh
+import zenoh.shm
 
 from acquisition.config import NetworkSettings
 
 HUB = "tcp/127.0.0.1:7447"
+SHM_MIN_BYTES = 64 * 1024  # payloads this large go through the publisher's shared memory
+SHM_POOL_BYTES = 256 * 2**20  # per publishing process, at most a quarter of /dev/shm's free space
+SHM_DIR = "/dev/shm"
 BLOCK_WAIT_BEFORE_CLOSE_US = 600_000_000  # 10 minutes
 ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 
@@ -35,6 +49,7 @@ def _config(listen: list[str], connect: list[str], security: NetworkSettings | N
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps("peer"))
     c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")  # see SharedMemory
     c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
     # zenoh closes a link whose BLOCK queue stays full for 5 s (its default), losing what
@@ -51,6 +66,42 @@ def _config(listen: list[str], connect: list[str], security: NetworkSettings | N
         c.insert_json5("transport/link/tls/listen_certificate", json.dumps(security.tls_certificate))
         c.insert_json5("transport/link/tls/listen_private_key", json.dumps(security.tls_private_key))
     return c
+
+
+class SharedMemory:
+    """This process's pool for large payloads (the module docstring says why explicit).
+
+    Created on the first large payload, sized to SHM_POOL_BYTES or a quarter of the free
+    space of /dev/shm (a container's is often 64 MB), and not at all where that is under
+    4 frames of the size asked for: such payloads then travel as plain bytes (TCP)."""
+
+    def __init__(self, pool_bytes: int = SHM_POOL_BYTES):
+        self.pool_bytes = pool_bytes
+        self._provider: zenoh.shm.ShmProvider | None = None
+        self._tried = False
+
+    def payload(self, data) -> bytes | zenoh.ZBytes:
+        """``data`` as it should be put: in this pool (one copy) when large, else as is.
+        Blocks while the pool is full, until its consumers let buffers go."""
+        size = len(data)
+        if size < SHM_MIN_BYTES or not self._ready(size):
+            return data
+        buf = self._provider.alloc(size, policy=zenoh.shm.BlockOn(zenoh.shm.GarbageCollect()))
+        buf[0:size] = data
+        return zenoh.ZBytes(buf)
+
+    def _ready(self, size: int) -> bool:
+        if not self._tried:
+            self._tried = True
+            try:
+                free = os.statvfs(SHM_DIR)
+                pool = min(self.pool_bytes, free.f_bavail * free.f_frsize // 4)
+            except OSError:
+                pool = 0
+            if pool >= 4 * size:
+                self._provider = zenoh.shm.ShmProvider.default_backend(pool)
+                self.pool_bytes = pool
+        return self._provider is not None and size <= self.pool_bytes // 4
 
 
 def reachable(listen: tuple[str, ...] | list[str]) -> list[str]:

@@ -26,6 +26,7 @@ import zenoh
 
 from acquisition.errors import RunFailure
 from acquisition.messages import Sequencer, common_header
+from acquisition.network import SharedMemory
 from recordings import frame, topics
 
 STATUS_PERIOD_S = 1.0
@@ -100,6 +101,7 @@ class Node:
         self.failed = threading.Event()
         self.failure: NodeFailed | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._shm = SharedMemory()
         self._lock = threading.Lock()
         self._event_lock = threading.Lock()
         self._throttle = _Throttle(THROTTLE_PERIOD_S)
@@ -157,7 +159,7 @@ class Node:
         return self.wait_for_subscribers(topics.config(self.session_name), timeout_s)
 
     def put(self, key: str, data: bytes) -> None:
-        self.publisher(key).put(data)
+        self.publisher(key).put(self._shm.payload(data))
 
     def header(self, kind: str, key: str) -> dict:
         """The common header keys (with this node's run), taking the next ``seq`` of ``key``."""

@@ -6,11 +6,8 @@ congestion control slows the sources. Nothing is dropped and memory stays bounde
 backlog shows in ``status`` and a warning ``event`` says when the recorder falls behind.
 
 Each sample is copied out of zenoh in its callback, never held in a zenoh FIFO: a large
-frame arrives in the publisher's shared memory, which zenoh's watchdog hands back to the
-publisher once this process has not confirmed it for about 100 ms. A recorder held up
-longer than that (stopped, swapped out, starved of CPU) with samples queued inside zenoh
-would read them after the publisher had written later frames into them: duplicated,
-missing or torn frames (seen under SIGSTOP, docs/troubleshooting.md).
+frame arrives in its publisher's shared-memory pool (``acquisition.network.SharedMemory``),
+and a buffer held here is one the publisher cannot reuse, so the copy frees it at once.
 
 What reaches the file, and what does not:
 

@@ -1,15 +1,17 @@
 """Transport and recording throughput, each against a baseline measured in the same run.
 
-    python tests/bench/bench_transport.py [--blocks N] [--acquire CONFIG]
+    python tests/bench/bench_transport.py [--blocks N] [--acquire CONFIG [--runs R] [--against DIR]]
 
 1. zenoh: rf frames (3.54 MB, the paper's block) from one process to another, reliable
    with BLOCK congestion control, shared memory on and off; GB/s, blocks/s, losses (seq
    gaps). Baseline: a plain in-process memory copy of the same bytes.
-2. MCAP: FrameWriter with none / lz4 / zstd on rendered RF (the paper session if it is
-   in the cache, else synthetic echoes in noise), fsync at the end. Baseline: raw
-   ``write`` of the same bytes to a file, fsync at the end.
-3. With ``--acquire CONFIG``: ``ulaop acquire`` of that config as fast as possible
-   (pacing "fast"); achieved volumes/s and losses from the recording.
+2. With ``--acquire CONFIG``: ``ulaop acquire`` of that config as fast as possible
+   (pacing "fast"), ``--runs`` times; achieved volumes/s and losses from the recording.
+   With ``--against DIR`` (a checkout of other code, e.g. ``git worktree add DIR REV``)
+   the same session with that code's ``ulaop`` alternates with this one's, and the ratio
+   of the medians is printed.
+
+The recorder's own throughput against the disk is ``bench_recorder.py``.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def _zenoh_config(endpoint: str, listen: bool, shm: bool):
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("transport/shared_memory/enabled", "true" if shm else "false")
+    c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")  # as in acquisition.network
     return c
 
 
@@ -97,12 +100,15 @@ def _subscriber(endpoint: str, shm: bool, n: int) -> None:
 def _publisher(endpoint: str, shm: bool, n: int) -> None:
     import zenoh
 
+    from acquisition.network import SharedMemory
+
     frames = rf_frames(n)  # encoded before the clock starts: this measures the transport
+    pool = SharedMemory() if shm else None  # the nodes' own pool (the one copy in)
     with zenoh.open(_zenoh_config(endpoint, False, shm)) as z:
         pub = z.declare_publisher("bench/rf", congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
         time.sleep(1.0)  # let the peers connect
         for f in frames:
-            pub.put(f)
+            pub.put(pool.payload(f) if pool else f)
         time.sleep(2.0)  # session.close() drops what is still queued
 
 
@@ -133,35 +139,7 @@ def memcpy_gb_s(frames: list[bytes]) -> float:
     return len(frames) * len(frames[0]) / statistics.median(times) / 1e9
 
 
-def recorder_throughput(frames: list[bytes], directory: Path) -> dict[str, float]:
-    from recordings.mcap_io import FrameWriter
-
-    total = sum(len(f) for f in frames)
-    out = {}
-    path = directory / "raw.bin"
-    t = time.perf_counter()
-    with open(path, "wb") as fh:
-        for f in frames:
-            fh.write(f)
-        fh.flush()
-        os.fsync(fh.fileno())
-    out["raw write"] = total / (time.perf_counter() - t) / 1e9
-    sizes = {}
-    for comp in ("none", "lz4", "zstd"):
-        path = directory / f"{comp}.mcap"
-        t = time.perf_counter()
-        with FrameWriter(path, compression=comp) as w:
-            for k, f in enumerate(frames):
-                w.write_frame("ulaop/bench/rf/A", f, k, k)
-        with open(path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        out[comp] = total / (time.perf_counter() - t) / 1e9
-        sizes[comp] = path.stat().st_size / total
-        path.unlink()
-    return out, sizes
-
-
-def acquire_fast(config: Path) -> dict:
+def acquire_fast(config: Path, tree: Path = REPO) -> dict:
     from acquisition.config import load_config
     from recordings import topics
     from recordings.mcap_io import inspect
@@ -173,7 +151,7 @@ def acquire_fast(config: Path) -> dict:
     fast.write_text(text)
     out = fast.with_suffix(".mcap")
     t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(fast), "--out", str(out)], cwd=REPO, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(fast), "--out", str(out)], cwd=tree, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(tree)))
     wall = time.perf_counter() - t
     info = inspect(out)
     rf = [info.topics[topics.rf(cfg.name, u.name)] for u in cfg.units]
@@ -187,6 +165,8 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser()
     p.add_argument("--blocks", type=int, default=200)
     p.add_argument("--acquire")
+    p.add_argument("--runs", type=int, default=1, help="acquire sessions per code tree")
+    p.add_argument("--against", help="another checkout whose acquire alternates with this one's")
     p.add_argument("--role", choices=("sub", "pub"))
     p.add_argument("--endpoint")
     p.add_argument("--shm", type=int, default=1)
@@ -207,16 +187,20 @@ def main(argv=None) -> dict:
         label = "zenoh SHM on " if shm else "zenoh SHM off"
         print(f"{label}: {r['gb_s']:.2f} GB/s, {r['blocks_s']:.0f} blocks/s, lost {r['lost']}, in order {r['order_ok']}; {r['gb_s'] / copy:.2f} of memcpy, {r['gb_s'] / 2.36:.2f}x the paper's 2.36 GB/s")
         results[f"zenoh_shm_{int(shm)}"] = r
-    with tempfile.TemporaryDirectory(dir=str(REPO)) as tmp:
-        rec, sizes = recorder_throughput(frames * 2, Path(tmp))
-    for k, v in rec.items():
-        extra = f", file {sizes[k]:.2f} of raw" if k in sizes else ""
-        print(f"MCAP {k:9s}: {v:.2f} GB/s ({v / rec['raw write']:.2f} of raw write{extra})")
-    results["recorder"] = rec
     if args.acquire:
-        a = acquire_fast(Path(args.acquire))
-        print(f"acquire {args.acquire} (fast): exit {a['exit']}, {a['volumes']} volumes, lost {a['lost']}, {a['volumes_per_s']:.0f} volumes/s, {a['gb_s']:.2f} GB/s recorded, wall {a['wall_s']:.0f} s")
-        results["acquire"] = a
+        trees = {"this code": REPO} | ({"against": Path(args.against).resolve()} if args.against else {})
+        runs: dict[str, list[dict]] = {name: [] for name in trees}
+        for _ in range(args.runs):
+            for name, tree in trees.items():
+                a = acquire_fast(Path(args.acquire).resolve(), tree)
+                runs[name].append(a)
+                print(f"acquire {args.acquire} (fast), {name} ({tree}): exit {a['exit']}, {a['volumes']} volumes, lost {a['lost']}, {a['volumes_per_s']:.0f} volumes/s, {a['gb_s']:.2f} GB/s recorded, wall {a['wall_s']:.0f} s", flush=True)
+        medians = {name: statistics.median(a["volumes_per_s"] for a in r) for name, r in runs.items()}
+        for name, m in medians.items():
+            print(f"acquire median, {name}: {m:.0f} volumes/s")
+        if args.against:
+            print(f"acquire_vs_against: {medians['this code'] / medians['against']:.2f}")
+        results["acquire"] = runs
     return results
 
 

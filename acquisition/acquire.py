@@ -468,10 +468,10 @@ def _summary(out: Path, watch: SessionWatch, session: str) -> None:
     if not out.exists():
         print(f"recording: {out} was not created")
         return
-    from recordings.mcap_io import format_info, inspect
+    from recordings.mcap_io import format_info, recording_info
 
     try:
-        info = inspect(out)
+        info = recording_info(out)
     except Exception as exc:  # the summary must never hide the session's own outcome
         print(f"warning: could not summarise {out}: {exc}", file=sys.stderr)
         return

@@ -166,10 +166,10 @@ def cmd_replay(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from recordings.mcap_io import format_info, inspect
+    from recordings.mcap_io import format_info, recording_info
 
     _readable(args.file)
-    print(format_info(inspect(Path(args.file))))
+    print(format_info(recording_info(Path(args.file), args.check)))
     return 0
 
 
@@ -349,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("info", help="topics, counts, duration, config, losses of a recording")
     s.add_argument("file")
+    s.add_argument("--check", action="store_true", help="read every frame and check its CRC and seq (default: the summary's tally, at once; a cut file is always read)")
     s.set_defaults(run=cmd_info)
 
     s = sub.add_parser("repair", help="rewrite a cut recording (crash, full disk) as a valid indexed file")

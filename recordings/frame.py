@@ -67,11 +67,12 @@ FIXED_SIZE = _FIXED.size  # 24
 _MAX_NDIM = 32
 
 
-def crc32(data) -> int:
-    """CRC-32 (zlib's polynomial and value) of a bytes-like object or C-contiguous array."""
+def crc32(data, start: int = 0) -> int:
+    """CRC-32 (zlib's polynomial and value) of a bytes-like object or C-contiguous array;
+    ``start`` is the CRC of what came before (to checksum a sequence of buffers)."""
     if isinstance(data, np.ndarray):
         data = np.ascontiguousarray(data).view(np.uint8).reshape(-1)
-    return _crc32(data) & 0xFFFFFFFF
+    return _crc32(data, start) & 0xFFFFFFFF
 
 
 class FrameError(ValueError):

@@ -20,7 +20,7 @@ import json
 import os
 import struct
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import IO
 
@@ -30,14 +30,15 @@ from mcap.opcode import Opcode
 from mcap.reader import McapReader, make_reader
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import MCAP0_MAGIC, CompressionType, IndexType, Writer
+from mcap.writer import MCAP0_MAGIC
 
 from recordings import topics as topic_names
 from recordings.frame import FrameError, decode, peek_header
+from recordings.mcap_writer import McapWriter, check_writer_args
 
 MiB = 1024 * 1024
-COMPRESSIONS = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
+_IOV_MAX = os.sysconf("SC_IOV_MAX")  # buffers per writev (1024 on Linux)
 _RECORD_PREFIX = struct.Struct("<BQ")  # every MCAP record starts with opcode u8, length u64
 _MAGIC_SIZE = len(MCAP0_MAGIC)
 
@@ -89,27 +90,6 @@ class RecordedFrame:
     message_encoding: str
 
 
-def _check_writer_args(compression: str, chunk_size: int) -> None:
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
-    if not isinstance(chunk_size, int) or chunk_size <= 0:
-        raise ValueError(f"chunk_size must be a positive number of bytes, got {chunk_size!r}")
-
-
-def _mcap_writer(stream: IO[bytes], compression: str, chunk_size: int) -> Writer:
-    """The writer options every recording uses: chunked, all indexes, statistics, summary."""
-    _check_writer_args(compression, chunk_size)
-    return Writer(
-        stream,
-        chunk_size=chunk_size,
-        compression=COMPRESSIONS[compression],
-        index_types=IndexType.ALL,
-        use_chunking=True,
-        use_statistics=True,
-        use_summary_offsets=True,
-    )
-
-
 @dataclass
 class _ChannelState:
     id: int
@@ -124,8 +104,9 @@ class FrameWriter:
     Parameters
     ----------
     path : the file to create (an existing file is replaced).
-    compression : chunk compression, "lz4" (the default), "zstd" (smaller files, several
-        times slower to write) or "none".
+    compression : "lz4" (the default), "zstd" or "none", for chunks of small messages
+        only: a chunk holding a large one (channel data, volumes) is stored as it is
+        (:mod:`recordings.mcap_writer`).
     chunk_size : bytes of messages gathered before a chunk is compressed and written. A
         killed writer loses the chunk in progress (see :meth:`flush`).
     software_version : written into the header's library string and the session metadata.
@@ -142,15 +123,16 @@ class FrameWriter:
         self.software_version = software_version
         self.messages_written = 0
         # Checked before the file is opened, so a typo replaces no existing recording.
-        _check_writer_args(compression, chunk_size)
+        check_writer_args(compression, chunk_size)
         self._file = _RecordFile(self.path)
         try:
-            self._writer = _mcap_writer(self._file, compression, chunk_size)
+            self._writer = McapWriter(self._file, compression, chunk_size)
             self._writer.start(profile="", library=f"ulaop-stream/{software_version}")
         except BaseException:
             self._file.close()
             raise
         self._channels: dict[str, _ChannelState] = {}
+        self._tally = _Tally()  # stored at close: what `ulaop info` reads without a scan
         self._schemas: dict[str, tuple[int, str, bytes]] = {}  # name -> (id, encoding, data)
         self._session_written = False
         self.closed = False
@@ -200,6 +182,11 @@ class FrameWriter:
         """
         self._check_open()
         self._add(self._channel(topic, 0, topic_names.FRAME_ENCODING), data, log_time_ns, publish_time_ns)
+        try:
+            header = peek_header(data)
+        except FrameError:
+            header = None
+        self._tally.add(topic, topic_names.FRAME_ENCODING, len(data), log_time_ns, header)
 
     def write_message(
         self,
@@ -227,6 +214,7 @@ class FrameWriter:
         else:
             schema_id = known[0]
         self._add(self._channel(topic, schema_id, message_encoding), data, log_time_ns, publish_time_ns)
+        self._tally.add(topic, message_encoding, len(data), log_time_ns, None)
 
     def set_session(self, config_json: str) -> None:
         """Write the ``topics.SESSION_METADATA`` record: the config JSON and software version.
@@ -261,7 +249,8 @@ class FrameWriter:
             self._file.sync()
 
     def close(self) -> None:
-        """Write the last chunk, the summary and the footer, and close the file. Idempotent.
+        """Write the last chunk, the per-topic tally (``ulaop.topics``), the summary and
+        the footer, sync the file to the disk and close it. Idempotent.
 
         If that fails (disk full), the file keeps every record written before, ending on
         a complete one: a cut recording that :func:`iter_frames` and :func:`repair` read.
@@ -270,7 +259,9 @@ class FrameWriter:
             return
         self.closed = True  # even if finishing fails (disk full): the file is done either way
         try:
+            self._writer.add_metadata(topic_names.TOPICS_METADATA, {"topics": _topics_to_json(self._tally.result())})
             self._writer.finish()
+            self._file.sync()  # a closed recording is on the disk, not only in the page cache
         finally:
             self._size_at_close = self._file.tell()
             self._file.close()
@@ -279,10 +270,11 @@ class FrameWriter:
 class _RecordFile:
     """The recording's file, written so that it always ends on a whole MCAP record.
 
-    The mcap writer hands over each record (a chunk, its message indexes, the summary)
-    in one ``write``; one that fails part-way (disk full, file-size limit, I/O error) is
-    cut back to where it began before the error goes on, so the bytes on disk stay a
-    sequence of complete records. Unbuffered: the writer's records are large already.
+    The writer hands over whole records (a chunk and its message indexes, the summary)
+    in one ``write`` or ``writev``; one that fails part-way (disk full, file-size limit,
+    I/O error) is cut back to where it began before the error goes on, so the bytes on
+    disk stay a sequence of complete records. Unbuffered: the writer's records are large
+    already, and ``writev`` hands a chunk's buffers to the kernel without joining them.
     """
 
     def __init__(self, path: Path):
@@ -290,11 +282,20 @@ class _RecordFile:
         self._position = 0
 
     def write(self, data) -> int:
-        view = memoryview(data).cast("B")
-        done = 0
+        return self.writev([data])
+
+    def writev(self, buffers) -> int:
+        views = [v for v in (memoryview(b).cast("B") for b in buffers) if len(v)]
+        done, i = 0, 0
         try:
-            while done < len(view):
-                done += os.write(self._fd, view[done:])
+            while i < len(views):
+                n = os.writev(self._fd, views[i : i + _IOV_MAX])
+                done += n
+                while i < len(views) and n >= len(views[i]):  # the buffers written whole
+                    n -= len(views[i])
+                    i += 1
+                if n:
+                    views[i] = views[i][n:]
         except OSError:
             try:
                 os.ftruncate(self._fd, self._position)
@@ -602,6 +603,7 @@ class RecordingInfo:
     cut: bool
     start_ns: int | None
     end_ns: int | None
+    checked: bool = True  # every frame read and its CRC checked (False: from the summary)
 
     @property
     def duration_s(self) -> float:
@@ -648,10 +650,67 @@ def _seq_key(topic: str, header: dict) -> tuple:
     return (topic,)
 
 
+class _Tally:
+    """Per-topic counts of a recording, message by message: as :class:`FrameWriter`
+    writes it, or as :func:`inspect` reads it back."""
+
+    def __init__(self) -> None:
+        self.topics: dict[str, TopicInfo] = {}
+        self.config = None  # the first config frame's config
+        self._seqs: dict[tuple, set[int]] = {}  # sets, not a running counter: reordered frames are not losses
+
+    def add(self, topic: str, encoding: str, size: int, log_time_ns: int, header: dict | None, bad_reason: str | None = None) -> None:
+        info = self.topics.get(topic)
+        if info is None:
+            info = self.topics[topic] = TopicInfo(topic, encoding)
+        info.messages += 1
+        info.bytes += size
+        info.first_log_ns = log_time_ns if info.first_log_ns is None else min(info.first_log_ns, log_time_ns)
+        info.last_log_ns = log_time_ns if info.last_log_ns is None else max(info.last_log_ns, log_time_ns)
+        if bad_reason is not None:
+            info.bad_frames += 1
+            info.bad_reasons[bad_reason] = info.bad_reasons.get(bad_reason, 0) + 1
+        if header is None:
+            return
+        if info.kind is None:
+            info.kind = header["kind"]
+        seen = self._seqs.setdefault(_seq_key(topic, header), set())
+        if header["seq"] in seen:
+            info.duplicated += 1
+        seen.add(header["seq"])
+        if self.config is None and header["kind"] == "config":
+            self.config = _config_of(header["config"])
+
+    def result(self) -> dict[str, TopicInfo]:
+        """The topics, their losses counted (a seq's gaps up to its highest)."""
+        for info in self.topics.values():
+            info.lost = 0
+        for key, seen in self._seqs.items():
+            self.topics[key[0]].lost += max(seen) + 1 - len(seen)
+        return self.topics
+
+
+def _info(path, topics: dict[str, TopicInfo], config, source, metadata: dict, cut: bool, checked: bool) -> RecordingInfo:
+    firsts = [t.first_log_ns for t in topics.values() if t.first_log_ns is not None]
+    lasts = [t.last_log_ns for t in topics.values() if t.last_log_ns is not None]
+    return RecordingInfo(
+        path=str(path),
+        topics=topics,
+        config=config,
+        config_source=source,
+        software_version=metadata.get("software_version"),
+        cut=cut,
+        start_ns=min(firsts, default=None),
+        end_ns=max(lasts, default=None),
+        checked=checked,
+    )
+
+
 def inspect(path) -> RecordingInfo:
     """Read a whole recording and tally it per topic (counts, times, losses, bad frames).
 
-    Every frame is decoded with its CRC checked, so this reads and checksums all the data.
+    Every frame is decoded with its CRC checked, so this reads and checksums all the data
+    (``ulaop info --check``; :func:`summarize` answers from the summary at once).
 
     Raises
     ------
@@ -659,51 +718,87 @@ def inspect(path) -> RecordingInfo:
     """
     cut = is_cut(path)
     metadata = read_metadata(path)
-    config, source = metadata.get("config"), "metadata" if metadata else None
-    infos: dict[str, TopicInfo] = {}
-    seqs: dict[tuple, set[int]] = {}  # sets, not a running counter: reordered frames are not losses
-    start = end = None
+    tally = _Tally()
     for message in iter_frames(path):
-        info = infos.get(message.topic)
-        if info is None:
-            info = infos[message.topic] = TopicInfo(message.topic, message.message_encoding)
-        info.messages += 1
-        info.bytes += len(message.data)
-        t = message.log_time_ns
-        info.first_log_ns = t if info.first_log_ns is None else min(info.first_log_ns, t)
-        info.last_log_ns = t if info.last_log_ns is None else max(info.last_log_ns, t)
-        start = t if start is None else min(start, t)
-        end = t if end is None else max(end, t)
-        if message.message_encoding != topic_names.FRAME_ENCODING:
-            continue
+        header = bad = None
+        if message.message_encoding == topic_names.FRAME_ENCODING:
+            try:
+                header = decode(message.data).header
+            except FrameError as exc:
+                bad = exc.reason
+                if exc.reason == "crc":
+                    header = peek_header(message.data)  # the header is sound, only the payload is not
+        tally.add(message.topic, message.message_encoding, len(message.data), message.log_time_ns, header, bad)
+    topics = tally.result()
+    config, source = metadata.get("config"), "metadata" if metadata else None
+    if config is None and tally.config is not None:
+        config, source = tally.config, "config frame"
+    return _info(path, topics, config, source, metadata, cut, checked=True)
+
+
+def summarize(path) -> RecordingInfo | None:
+    """What :func:`inspect` says, from the summary alone: the per-topic tally that
+    :class:`FrameWriter` stores when it closes a file, and the session record. Reads a
+    few kilobytes whatever the file's size; no frame is read or checked, so bad frames
+    are not counted (``checked`` is False). None for a cut file, or one without a tally
+    (written by another program): only :func:`inspect` can tell then.
+
+    Raises
+    ------
+    RecordingError : as :func:`iter_frames`.
+    """
+    with _open(path) as f:
+        _read_start(path, f)
+        reader = _indexed_reader(f)
+        if reader is None:
+            return None
         try:
-            header = decode(message.data).header
-        except FrameError as exc:
-            info.bad_frames += 1
-            info.bad_reasons[exc.reason] = info.bad_reasons.get(exc.reason, 0) + 1
-            if exc.reason != "crc":
-                continue
-            header = peek_header(message.data)  # the header is sound, only the payload is not
-        if info.kind is None:
-            info.kind = header["kind"]
-        seen = seqs.setdefault(_seq_key(message.topic, header), set())
-        if header["seq"] in seen:
-            info.duplicated += 1
-        seen.add(header["seq"])
-        if config is None and header["kind"] == "config":
-            config, source = _config_of(header["config"]), "config frame"
-    for key, seen in seqs.items():
-        infos[key[0]].lost += max(seen) + 1 - len(seen)
-    return RecordingInfo(
-        path=str(path),
-        topics=infos,
-        config=config,
-        config_source=source,
-        software_version=metadata.get("software_version"),
-        cut=cut,
-        start_ns=start,
-        end_ns=end,
-    )
+            records = {r.name: r for r in reader.iter_metadata()}
+        except _PARSE_ERRORS as exc:
+            raise RecordingError(f"{path}: corrupt metadata ({exc})") from None
+    tally = records.get(topic_names.TOPICS_METADATA)
+    topics = None if tally is None else _topics_from_json(tally.metadata.get("topics"))
+    if topics is None:
+        return None
+    metadata = read_metadata(path)
+    return _info(path, topics, metadata.get("config"), "metadata" if metadata else None, metadata, cut=False, checked=False)
+
+
+def recording_info(path, check: bool = False) -> RecordingInfo:
+    """``ulaop info``: :func:`summarize` where it can answer, else (or with ``check``)
+    :func:`inspect`."""
+    return (None if check else summarize(path)) or inspect(path)
+
+
+_TOPIC_FIELDS = {f.name for f in fields(TopicInfo)}
+
+
+def _topics_to_json(topics: dict[str, TopicInfo]) -> str:
+    return json.dumps({name: asdict(t) for name, t in topics.items()})
+
+
+def _topics_from_json(text) -> dict[str, TopicInfo] | None:
+    """The stored tally, or None for anything that is not one (never trusted further)."""
+    try:
+        raw = json.loads(text)
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(raw, dict):
+        return None
+    out = {}
+    for name, d in raw.items():
+        if not (isinstance(d, dict) and set(d) == _TOPIC_FIELDS and d["topic"] == name):
+            return None
+        ints = [d[k] for k in ("messages", "bytes", "lost", "duplicated", "bad_frames")]
+        times = [d["first_log_ns"], d["last_log_ns"]]
+        if not (all(type(v) is int and v >= 0 for v in ints) and all(v is None or type(v) is int for v in times)):
+            return None
+        if not (isinstance(d["message_encoding"], str) and (d["kind"] is None or isinstance(d["kind"], str))):
+            return None
+        if not (isinstance(d["bad_reasons"], dict) and all(isinstance(k, str) and type(v) is int for k, v in d["bad_reasons"].items())):
+            return None
+        out[name] = TopicInfo(**d)
+    return out
 
 
 def _dig(tree, *keys):
@@ -743,8 +838,9 @@ def format_info(info: RecordingInfo) -> str:
     lines.append(f"{'topic':<{width}}  {'kind':<7} {'messages':>8} {'lost':>6} {'bad':>5} {'MB':>10} {'MB/s':>8}")
     for t in info.topics.values():
         rate = "-" if t.rate_bytes_per_s is None else f"{t.rate_bytes_per_s / 1e6:.2f}"
+        bad = t.bad_frames if info.checked else "-"
         lines.append(
-            f"{t.topic:<{width}}  {t.kind or '-':<7} {t.messages:>8} {t.lost:>6} {t.bad_frames:>5} "
+            f"{t.topic:<{width}}  {t.kind or '-':<7} {t.messages:>8} {t.lost:>6} {bad:>5} "
             f"{t.bytes / 1e6:>10.2f} {rate:>8}"
         )
     if info.lost or info.duplicated or info.bad_frames:
@@ -758,6 +854,8 @@ def format_info(info: RecordingInfo) -> str:
         lines.append(f"losses: {info.lost} frames lost, {info.duplicated} duplicated, {info.bad_frames} bad; " + "; ".join(losses))
     else:
         lines.append("losses: none")
+    if not info.checked:
+        lines.append("frames: not read (the summary's tally); `ulaop info --check` reads every frame and checks its CRC and seq")
     if info.cut:
         lines.append("cut: recording ends without a summary (crash or full disk); `ulaop repair` rewrites it")
     return "\n".join(lines)
@@ -783,7 +881,7 @@ def repair(src, dst, compression: str = "lz4", chunk_size: int = 4 * MiB) -> int
     ValueError : ``dst`` is ``src``.
     RecordingError : ``src`` is unreadable, or corrupt before where it was cut.
     """
-    _check_writer_args(compression, chunk_size)
+    check_writer_args(compression, chunk_size)
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve() or (dst.exists() and src.exists() and os.path.samefile(src, dst)):
         raise ValueError(f"repair: destination {dst} is the source; write the repaired copy to another file")
@@ -791,11 +889,14 @@ def repair(src, dst, compression: str = "lz4", chunk_size: int = 4 * MiB) -> int
     with _open(src) as f:
         header = _read_start(src, f)
         try:
-            with open(partial, "wb") as out:
-                writer = _mcap_writer(out, compression, chunk_size)
+            out = _RecordFile(partial)
+            try:
+                writer = McapWriter(out, compression, chunk_size)
                 writer.start(profile=header.profile, library=header.library)
                 count = _copy_records(src, f, writer)
                 writer.finish()
+            finally:
+                out.close()
         except BaseException:
             partial.unlink(missing_ok=True)
             raise
@@ -803,7 +904,7 @@ def repair(src, dst, compression: str = "lz4", chunk_size: int = 4 * MiB) -> int
     return count
 
 
-def _copy_records(src, f: IO[bytes], writer: Writer) -> int:
+def _copy_records(src, f: IO[bytes], writer: McapWriter) -> int:
     """Copy the readable records of ``f`` into ``writer``, renumbering ids; count messages."""
     schema_ids: dict[int, int] = {0: 0}  # schema id 0 means "no schema" in both files
     channel_ids: dict[int, int] = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 PREFIX = "ulaop"
 FRAME_ENCODING = "ulaop.frame/1"  # MCAP message_encoding of every frame topic
 SESSION_METADATA = "ulaop.session"  # MCAP metadata record: config JSON + software version
+TOPICS_METADATA = "ulaop.topics"  # MCAP metadata record: the per-topic tally, written at close
 VIZ_PREFIX = "/viz"
 
 

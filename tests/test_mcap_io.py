@@ -20,7 +20,7 @@ import pytest
 from mcap.reader import make_reader
 
 from recordings import topics
-from recordings.frame import encode
+from recordings.frame import encode, peek_header
 from recordings.mcap_io import (
     FrameWriter,
     RecordedFrame,
@@ -31,6 +31,7 @@ from recordings.mcap_io import (
     iter_frames,
     read_metadata,
     repair,
+    summarize,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -543,3 +544,69 @@ def test_format_info_shows_topics_config_and_losses(tmp_path):
     assert row.split()[1:4] == ["rf", "3", "1"]
     assert "losses: 1 frames lost" in text
     assert "cut:" not in text
+
+
+# -- the summary's tally (`ulaop info` without --check) ---------------------------------
+
+
+def large_session(path) -> list[bytes]:
+    """rf frames over the writer's LARGE_MESSAGE (stored uncompressed), seq 2 missing."""
+    headers = [{k: v for k, v in peek_header(rf_frame("A", v)).items() if k not in ("dtype", "shape")} for v in range(4)]
+    frames = [encode({**h, "seq": s}, np.full((N_TX, 256, 80), v, np.int16)) for v, (h, s) in enumerate(zip(headers, [0, 1, 3, 4]))]
+    with FrameWriter(path, software_version="9.9.9") as w:
+        w.set_session(CONFIG_JSON)
+        w.write_frame(topics.config(SESSION), config_frame(), T0_NS, T0_NS)
+        for k, data in enumerate(frames):
+            w.write_frame(topics.rf(SESSION, "A"), data, T0_NS + (k + 1) * 10**8, T0_NS)
+        w.write_frame(topics.event(SESSION), event_frame(0, "recorder"), T0_NS + 10**9, T0_NS)
+        w.write_frame(topics.event(SESSION), event_frame(0, "recorder"), T0_NS + 10**9 + 1, T0_NS)  # repeated
+    return frames
+
+
+def test_the_summary_says_what_a_full_read_finds_without_reading_a_frame(tmp_path):
+    path = tmp_path / "s.mcap"
+    frames = large_session(path)
+    full, quick = inspect(path), summarize(path)
+    assert full.checked and quick is not None and not quick.checked
+    assert quick.topics == full.topics  # counts, bytes, times, kinds, losses, duplicates
+    assert (quick.config, quick.software_version, quick.start_ns, quick.end_ns) == (full.config, "9.9.9", T0_NS, T0_NS + 10**9 + 1)
+    assert (quick.topics[topics.rf(SESSION, "A")].lost, quick.topics[topics.event(SESSION)].duplicated) == (1, 1)
+    # one flipped payload byte: only reading the frames sees it
+    data = bytearray(path.read_bytes())
+    data[data.find(frames[1]) + len(frames[1]) - 1] ^= 0x40
+    path.write_bytes(bytes(data))
+    assert summarize(path).topics == quick.topics
+    assert inspect(path).topics[topics.rf(SESSION, "A")].bad_reasons == {"crc": 1}
+
+
+def test_ulaop_info_reads_the_summary_and_check_reads_every_frame(tmp_path):
+    path = tmp_path / "s.mcap"
+    frames = large_session(path)
+    data = bytearray(path.read_bytes())
+    data[data.find(frames[0]) + len(frames[0]) - 1] ^= 0x01
+    path.write_bytes(bytes(data))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    quick, full = (subprocess.run([sys.executable, "-m", "acquisition.cli", "info", str(path), *extra], capture_output=True, text=True, env=env, timeout=60) for extra in ([], ["--check"]))
+    assert quick.returncode == full.returncode == 0
+    row = lambda out: next(line.split() for line in out.splitlines() if line.startswith(topics.rf(SESSION, "A")))  # noqa: E731
+    assert row(quick.stdout)[1:5] == ["rf", "4", "1", "-"] and "info --check" in quick.stdout
+    assert row(full.stdout)[1:5] == ["rf", "4", "1", "1"] and "1 bad" in full.stdout
+
+
+def test_no_summary_for_a_cut_file_or_one_without_a_sound_tally(tmp_path):
+    path = tmp_path / "s.mcap"
+    large_session(path)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-200])
+    assert summarize(cut) is None and inspect(cut).cut
+    from mcap.writer import Writer
+
+    for tally in (None, "[1, 2]", '{"x": {"topic": "x"}}', "not json"):
+        other = tmp_path / "other.mcap"
+        with open(other, "wb") as f:
+            w = Writer(f)
+            w.start()
+            if tally is not None:
+                w.add_metadata(topics.TOPICS_METADATA, {"topics": tally})
+            w.finish()
+        assert summarize(other) is None, tally

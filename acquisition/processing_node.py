@@ -26,10 +26,10 @@ import numpy as np
 import zenoh
 
 from acquisition import messages
-from acquisition.config import SessionConfig
+from acquisition.config import SessionConfig, acquisition_mode, derived_figures
 from acquisition.node import HELD_SEQ, Node, query_config
 from acquisition.pipeline import Pipeline
-from drivers.sync import Synchronizer
+from drivers.sync import DEFAULT_MAX_PENDING, Synchronizer
 from recordings import frame, topics
 
 QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each for the paper)
@@ -37,6 +37,19 @@ DRAIN_TIMEOUT_S = 120.0
 NO_RECORDER_LINGER_S = 2.0
 SUBSCRIBER_WAIT_S = 5.0
 SUMMARY_VOLUMES = 20  # volumes listed per kind of problem in the closing summary event
+BURST_PAIRING_BYTES = 2 * 2**30  # halves a burst session may hold waiting for their partner
+
+
+def pairing_window(cfg: SessionConfig) -> int:
+    """How many newer volumes a half waits for its partner (``max_pending``). Streamed
+    units stay within tens of volumes of each other. Burst downloads run apart by up to
+    the whole burst (two driver processes behind one recorder: at 64, 91 of the paper's
+    333 volumes were dropped as incomplete), so a burst waits for all of it, up to
+    BURST_PAIRING_BYTES of halves."""
+    if acquisition_mode(cfg) != "burst":
+        return DEFAULT_MAX_PENDING
+    half = derived_figures(cfg)["bytes_per_volume_per_unit"]
+    return max(DEFAULT_MAX_PENDING, min(cfg.volumes, int(BURST_PAIRING_BYTES // half)))
 
 
 def wait_for_config(z: zenoh.Session, session_name: str, timeout_s: float, stop: threading.Event) -> tuple[SessionConfig, str | None] | None:
@@ -91,7 +104,7 @@ class ProcessingNode:
         self.with_iq = with_iq
         self.node = Node(z, cfg.name, node_name, run)
         self.pipeline = Pipeline(cfg)
-        self.sync = Synchronizer(cfg.units)
+        self.sync = Synchronizer(cfg.units, pairing_window(cfg))
         self.counts: Counter[str] = Counter()
         self._problem_volumes: dict[str, list[int]] = {}  # the first SUMMARY_VOLUMES of each kind
         self._queue: deque = deque()

@@ -147,3 +147,29 @@ def test_after_a_rearm_the_count_starts_afresh_from_the_next_block():
     assert count.add(volume, event0, [t + pause_ns for t in times]) == (0, 0)
     volume, event0, times = slave_block(5, since=20)
     assert count.add(volume, event0, [t + pause_ns for t in times]) == (0, 0)
+
+
+def _paired_when_one_unit_downloads_first(max_pending: int, volumes: int) -> int:
+    asm = VolumeAssembler(("A", "B"), max_pending)
+    paired = 0
+    for unit in "AB":  # a burst: unit A's whole download, then unit B's
+        for v in range(volumes):
+            done, _ = asm.add(unit, v, *block(v))
+            paired += len(done)
+    return paired
+
+
+def test_a_burst_session_waits_for_the_whole_burst_and_a_stream_for_tens_of_volumes():
+    import dataclasses
+
+    from acquisition.config import builtin_config_path, load_config
+    from acquisition.processing_node import BURST_PAIRING_BYTES, pairing_window
+
+    paper = load_config(builtin_config_path("paper"))  # burst: 333 volumes of 3.54 MB halves
+    assert pairing_window(paper) == paper.volumes == 333
+    assert _paired_when_one_unit_downloads_first(pairing_window(paper), 333) == 333
+    assert _paired_when_one_unit_downloads_first(64, 333) < 333 - 200  # the old fixed window
+    streamed = dataclasses.replace(paper, link=dataclasses.replace(paper.link, mode="stream", bandwidth_bytes_s=2e9))
+    assert pairing_window(streamed) == 64
+    longer = dataclasses.replace(paper, volumes=20_000)  # 71 GB per unit: bounded by memory, not by the burst
+    assert pairing_window(longer) == BURST_PAIRING_BYTES // paper.sequence.bytes_per_volume < 1000

@@ -26,6 +26,13 @@ def test_transport_benchmark():
     assert result["zenoh_shm_1"]["lost"] == 0 and result["zenoh_shm_0"]["lost"] == 0
 
 
+def test_recorder_benchmark():
+    from tests.bench.bench_recorder import main
+
+    result = main(["--frames", "100", "--runs", "2"])  # raises unless the recorder took every frame and exited 0
+    assert all(len(v) == 2 and min(v) > 0 for v in result["rates_gb_s"].values())
+
+
 def test_usb_benchmark():
     from tests.bench.bench_usb import LINK_BYTES_S, main
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import threading
 from pathlib import Path
 
 import zenoh
@@ -79,10 +80,12 @@ class SharedMemory:
         self.pool_bytes = pool_bytes
         self._provider: zenoh.shm.ShmProvider | None = None
         self._tried = False
+        self._lock = threading.Lock()  # nodes put from several threads
 
     def payload(self, data) -> bytes | zenoh.ZBytes:
         """``data`` as it should be put: in this pool (one copy) when large, else as is.
-        Blocks while the pool is full, until its consumers let buffers go."""
+        Blocks while the pool is full, until its consumers let buffers go (other threads
+        run meanwhile: the wait releases the GIL)."""
         size = len(data)
         if size < SHM_MIN_BYTES or not self._ready(size):
             return data
@@ -91,16 +94,17 @@ class SharedMemory:
         return zenoh.ZBytes(buf)
 
     def _ready(self, size: int) -> bool:
-        if not self._tried:
-            self._tried = True
-            try:
-                free = os.statvfs(SHM_DIR)
-                pool = min(self.pool_bytes, free.f_bavail * free.f_frsize // 4)
-            except OSError:
-                pool = 0
-            if pool >= 4 * size:
-                self._provider = zenoh.shm.ShmProvider.default_backend(pool)
-                self.pool_bytes = pool
+        with self._lock:
+            if not self._tried:
+                self._tried = True
+                try:
+                    free = os.statvfs(SHM_DIR)
+                    pool = min(self.pool_bytes, free.f_bavail * free.f_frsize // 4)
+                except OSError:
+                    pool = 0
+                if pool >= 4 * size:
+                    self._provider = zenoh.shm.ShmProvider.default_backend(pool)
+                    self.pool_bytes = pool
         return self._provider is not None and size <= self.pool_bytes // 4
 
 

@@ -1,0 +1,80 @@
+"""Large payloads through the publisher's own shared-memory pool (SPEC section 9.4): a
+consumer stopped while it holds samples reads them as they were sent, afterwards."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from acquisition import network
+from acquisition.network import SharedMemory, open_session
+from tests.nodes import free_endpoint
+
+REPO = Path(__file__).resolve().parents[1]
+FRAME = 200_000
+FRAMES = 250
+
+# A slow consumer: samples wait in a zenoh FIFO (held in shared memory) while it sleeps.
+CONSUMER = """
+import struct, sys, time, zenoh
+from acquisition.network import open_session
+with open_session(connect=[sys.argv[1]]) as z:
+    sub = z.declare_subscriber("t/large", zenoh.handlers.FifoChannel(64))
+    print("ready", flush=True)
+    got = []
+    while len(got) < int(sys.argv[2]):
+        b = sub.recv().payload.to_bytes()
+        v = struct.unpack_from("<q", b)[0]
+        got.append(v if b == struct.pack("<q", v) * (len(b) // 8) else -1)  # -1: torn
+        time.sleep(0.03)
+    print(" ".join(map(str, got)), flush=True)
+"""
+
+
+def test_small_payloads_stay_bytes_and_large_ones_go_through_the_pool_unchanged():
+    pool = SharedMemory()
+    small, large = b"x" * 100, bytes(range(256)) * 1000
+    assert pool.payload(small) is small
+    z = pool.payload(large)
+    assert isinstance(z, zenoh.ZBytes) and z.as_shm() is not None and z.to_bytes() == large
+
+
+def test_no_pool_where_shared_memory_is_short(monkeypatch):
+    class Tiny:
+        f_bavail, f_frsize = 100, 4096  # 400 KB free: a quarter is under 4 frames
+
+    monkeypatch.setattr(network.os, "statvfs", lambda path: Tiny)
+    large = bytes(200_000)
+    assert SharedMemory().payload(large) is large
+
+
+def test_a_stopped_consumer_reads_every_frame_as_it_was_sent():
+    ep = free_endpoint()
+    with open_session([ep]) as z:
+        pub = z.declare_publisher("t/large", congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        consumer = subprocess.Popen([sys.executable, "-c", CONSUMER, ep, str(FRAMES)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        try:
+            assert consumer.stdout.readline().strip() == "ready"
+            deadline = time.monotonic() + 30
+            while not pub.matching_status.matching:
+                assert time.monotonic() < deadline, "the consumer's subscription never arrived"
+                time.sleep(0.01)
+            pool = SharedMemory()
+            for i in range(FRAMES):
+                pub.put(pool.payload(struct.pack("<q", i) * (FRAME // 8)))
+                if i == 80:  # its FIFO holds a backlog now: hang it (over zenoh's 100 ms watchdog) while we go on
+                    consumer.send_signal(signal.SIGSTOP)
+                    threading.Timer(2.5, consumer.send_signal, (signal.SIGCONT,)).start()
+                time.sleep(0.02)
+            out, _ = consumer.communicate(timeout=60)
+        finally:
+            consumer.kill()
+    assert [int(v) for v in out.split()] == list(range(FRAMES))

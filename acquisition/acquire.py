@@ -461,6 +461,10 @@ def _blocks_sent(watch: SessionWatch) -> int:
     return sum(watch.counter(n, "blocks") for n in list(watch.status) if n.startswith("driver"))
 
 
+FINAL_STATES = ("stopped", "interrupted", "failed", "fault")  # a node's state in its last status
+FINAL_STATUS_WAIT_S = 2.0
+
+
 def _summary(out: Path, watch: SessionWatch, session: str) -> None:
     """The recording's own account (``ulaop info``), and the blocks the drivers sent that
     it does not hold (a recorder that died or failed): its "losses" count only the gaps
@@ -476,8 +480,12 @@ def _summary(out: Path, watch: SessionWatch, session: str) -> None:
         print(f"warning: could not summarise {out}: {exc}", file=sys.stderr)
         return
     text = format_info(info)
+    drivers = sorted(n for n in watch.status if n.startswith("driver-"))
+    deadline = time.monotonic() + FINAL_STATUS_WAIT_S  # their last counts may still be on the way
+    while any(watch.state(n) not in FINAL_STATES for n in drivers) and time.monotonic() < deadline:
+        time.sleep(0.05)
     missing = []
-    for name in sorted(n for n in watch.status if n.startswith("driver-")):
+    for name in drivers:
         topic = topics.rf(session, name.removeprefix("driver-"))
         sent, kept = watch.counter(name, "blocks"), info.topics[topic].messages if topic in info.topics else 0
         if kept < sent:

@@ -74,10 +74,13 @@ class SharedMemory:
 
     Created on the first large payload, sized to SHM_POOL_BYTES or a quarter of the free
     space of /dev/shm (a container's is often 64 MB), and not at all where that is under
-    4 frames of the size asked for: such payloads then travel as plain bytes (TCP)."""
+    4 frames of the size asked for or the segment cannot be made (a file-size limit, no
+    /dev/shm): such payloads then travel as plain bytes (TCP), and ``on_unavailable`` is
+    told why, once."""
 
-    def __init__(self, pool_bytes: int = SHM_POOL_BYTES):
+    def __init__(self, pool_bytes: int = SHM_POOL_BYTES, on_unavailable=None):
         self.pool_bytes = pool_bytes
+        self.on_unavailable = on_unavailable
         self._provider: zenoh.shm.ShmProvider | None = None
         self._tried = False
         self._lock = threading.Lock()  # nodes put from several threads
@@ -102,9 +105,17 @@ class SharedMemory:
                     pool = min(self.pool_bytes, free.f_bavail * free.f_frsize // 4)
                 except OSError:
                     pool = 0
+                why = None
                 if pool >= 4 * size:
-                    self._provider = zenoh.shm.ShmProvider.default_backend(pool)
-                    self.pool_bytes = pool
+                    try:
+                        self._provider = zenoh.shm.ShmProvider.default_backend(pool)
+                        self.pool_bytes = pool
+                    except zenoh.ZError as exc:
+                        why = f"no {pool / 2**20:.0f} MiB segment in {SHM_DIR} ({exc})"
+                else:
+                    why = f"{SHM_DIR} has room for less than 4 frames of {size / 1e6:.2f} MB"
+                if why and self.on_unavailable is not None:
+                    self.on_unavailable(why)
         return self._provider is not None and size <= self.pool_bytes // 4
 
 

@@ -101,7 +101,7 @@ class Node:
         self.failed = threading.Event()
         self.failure: NodeFailed | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._shm = SharedMemory()
+        self._shm = SharedMemory(on_unavailable=lambda why: self.event("warning", "no_shared_memory", f"{self.name}: large frames go over TCP, slower: {why}"))
         self._lock = threading.Lock()
         self._event_lock = threading.Lock()
         self._throttle = _Throttle(THROTTLE_PERIOD_S)

@@ -47,13 +47,25 @@ def test_small_payloads_stay_bytes_and_large_ones_go_through_the_pool_unchanged(
     assert isinstance(z, zenoh.ZBytes) and z.as_shm() is not None and z.to_bytes() == large
 
 
-def test_no_pool_where_shared_memory_is_short(monkeypatch):
+def test_no_pool_where_shared_memory_is_short_or_cannot_be_made_and_the_node_is_told(monkeypatch):
     class Tiny:
         f_bavail, f_frsize = 100, 4096  # 400 KB free: a quarter is under 4 frames
 
-    monkeypatch.setattr(network.os, "statvfs", lambda path: Tiny)
-    large = bytes(200_000)
-    assert SharedMemory().payload(large) is large
+    large, told = bytes(200_000), []
+    with monkeypatch.context() as m:
+        m.setattr(network.os, "statvfs", lambda path: Tiny)
+        pool = SharedMemory(on_unavailable=told.append)
+        assert pool.payload(large) is large and pool.payload(large) is large
+    assert len(told) == 1 and "room for less than 4 frames" in told[0]
+
+    def refused(size):  # e.g. a file-size limit (RLIMIT_FSIZE) below the segment's size
+        raise zenoh.ZError("Unable to create POSIX shm segment: OS error 27")
+
+    monkeypatch.setattr(network.zenoh.shm.ShmProvider, "default_backend", refused)
+    told.clear()
+    pool = SharedMemory(on_unavailable=told.append)
+    assert pool.payload(large) is large and pool.payload(large) is large
+    assert len(told) == 1 and "OS error 27" in told[0]
 
 
 def test_a_stopped_consumer_reads_every_frame_as_it_was_sent():

@@ -114,10 +114,10 @@ def test_a_file_size_limit_mid_session_ends_acquire_with_one_error_line_and_a_re
     assert len(errors) == 1 and str(out) in errors[0] and "File too large" in errors[0], p.stderr
     assert "losses: none" not in p.stdout.splitlines()
     # the units' own clock: they stopped within seconds of the first block that did not fit
-    missing = re.search(r"unit A: (\d+) of (\d+) blocks sent are not in the recording", p.stdout)
-    assert missing, p.stdout
-    not_written, sent = map(int, missing.groups())
-    assert sent < 40 and not_written / VOLUME_RATE < 10, (not_written, sent)
+    missing = re.findall(r"unit [AB]: (\d+) of (\d+) blocks sent are not in the recording", p.stdout)
+    assert missing, p.stdout  # one unit's last blocks at least (which one is the race of the two streams)
+    for not_written, sent in (map(int, m) for m in missing):
+        assert sent < 40 and not_written / VOLUME_RATE < 10, (not_written, sent)
     no_process_left(config)
     recording_reads(out, env)
     assert any(m.topic == topics.rf(session, "A") for m in iter_frames(out))  # what was written before stays

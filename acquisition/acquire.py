@@ -490,7 +490,10 @@ def _summary(out: Path, watch: SessionWatch, session: str) -> None:
         sent, kept = watch.counter(name, "blocks"), info.topics[topic].messages if topic in info.topics else 0
         if kept < sent:
             missing.append(f"unit {name.removeprefix('driver-')}: {sent - kept} of {sent} blocks sent are not in the recording")
+    # a recording that ended early holds none of what came after, counted or not
+    if missing or watch.event_of("recorder", ("recording_failed",)) is not None or watch.state("recorder") == "failed":
+        text = text.replace("losses: none", "losses: none among the recorded frames")
     if missing:
-        text = text.replace("losses: none", "losses: none among the recorded frames") + "\nnot recorded: " + "; ".join(missing)
+        text += "\nnot recorded: " + "; ".join(missing)
     print(text)
 

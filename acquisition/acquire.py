@@ -53,6 +53,8 @@ PEER_SETTLE_S = 0.5  # then for gossip to link the peers it knows
 PEER_WAIT_MAX_S = 5.0
 LIVE_QUERY_S = 1.0
 OPTIONAL_NODES = ("processing", "view")  # their loss is reported, the session goes on
+FINAL_STATES = ("stopped", "interrupted", "failed", "fault")  # a node's state in its last status
+FINAL_STATUS_WAIT_S = 2.0  # for the drivers' last status, before the summary counts their blocks
 
 
 @dataclass
@@ -459,10 +461,6 @@ def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch, node: N
 def _blocks_sent(watch: SessionWatch) -> int:
     """The rf blocks the drivers published, by their last status."""
     return sum(watch.counter(n, "blocks") for n in list(watch.status) if n.startswith("driver"))
-
-
-FINAL_STATES = ("stopped", "interrupted", "failed", "fault")  # a node's state in its last status
-FINAL_STATUS_WAIT_S = 2.0
 
 
 def _summary(out: Path, watch: SessionWatch, session: str) -> None:

@@ -169,13 +169,13 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
         sync = default_sync_path(cfg, run)
         try:
             rec_args = ["record", "--session", cfg.name, "--out", str(out), "--compression", cfg.recording.compression, "--flush-interval", str(cfg.recording.flush_interval_s)]
-            # The consumers start together (each waits for the recorder before its first
+            # The consumers start together (each waits for the recorder, up to STARTUP_TIMEOUT_S, before its first
             # status); the drivers once they are all up, the processing node subscribed.
             children.spawn("recorder", common + rec_args + endpoints)
             if view_port is not None:
-                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port)] + endpoints)
+                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port), "--recorder-wait", str(STARTUP_TIMEOUT_S)] + endpoints)
             if cfg.processing.enabled:
-                children.spawn("processing", common + ["process", "--config", str(config_path)] + endpoints)
+                children.spawn("processing", common + ["process", "--config", str(config_path), "--recorder-wait", str(STARTUP_TIMEOUT_S)] + endpoints)
             failure = _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs, "the recorder")
             if failure is None and view_port is not None:
                 failure = _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S, procs, "the live view")

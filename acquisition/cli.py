@@ -152,7 +152,7 @@ def cmd_acquire(args) -> int:
 def cmd_view(args) -> int:
     from acquisition.view_node import run_view
 
-    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id)
+    return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id, args.recorder_wait)
 
 
 def cmd_replay(args) -> int:
@@ -232,7 +232,7 @@ def cmd_process(args) -> int:
             if found is None:
                 raise UsageError(f"process --session {args.session}: no config from the session within {CONFIG_WAIT_S:g} s (is its master driver or a replay running?)")
             cfg, run = found[0], run or found[1]
-        node = ProcessingNode(z, cfg, args.iq, run=run)
+        node = ProcessingNode(z, cfg, args.iq, run=run, recorder_wait_s=args.recorder_wait)
         try:
             while not stop.wait(0.2) and not node.node.failed.is_set():
                 pass
@@ -267,6 +267,10 @@ def _endpoints(p: argparse.ArgumentParser, run: bool = True) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--network", metavar="FILE", help="a TOML file whose [network] table gives authentication and TLS (a session config will do)")
+
+
+def _recorder_wait(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--recorder-wait", type=float, default=5.0, metavar="S", help="wait this long for a recorder before the first status, so that it is recorded (default 5 s; acquire, which starts one, gives 60)")
 
 
 def _security(args, cfg=None):
@@ -321,6 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback only)")
     s.add_argument("--port", type=int, default=8765, help="0 picks a free port")
     _endpoints(s)
+    _recorder_wait(s)
     s.set_defaults(run=cmd_view)
 
     s = sub.add_parser("replay", help="republish a recording on its zenoh keys")
@@ -340,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
     s.add_argument("--config", help="live: the session's config file")
     _endpoints(s)
+    _recorder_wait(s)
     s.set_defaults(run=cmd_process)
 
     s = sub.add_parser("report", help="figures and the localization-error table of a processed recording")

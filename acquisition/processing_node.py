@@ -35,7 +35,7 @@ from recordings import frame, topics
 QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each for the paper)
 DRAIN_TIMEOUT_S = 120.0
 NO_RECORDER_LINGER_S = 2.0
-SUBSCRIBER_WAIT_S = 5.0
+RECORDER_WAIT_S = 5.0  # default wait for a recorder's subscription before the first status
 SUMMARY_VOLUMES = 20  # volumes listed per kind of problem in the closing summary event
 BURST_PAIRING_BYTES = 2 * 2**30  # halves a burst session may hold waiting for their partner
 
@@ -99,7 +99,7 @@ def rf_problem(h: dict, payload: np.ndarray | None, cfg: SessionConfig) -> str |
 
 
 class ProcessingNode:
-    def __init__(self, z: zenoh.Session, cfg: SessionConfig, with_iq: bool = False, node_name: str = "processing", run: str | None = None):
+    def __init__(self, z: zenoh.Session, cfg: SessionConfig, with_iq: bool = False, node_name: str = "processing", run: str | None = None, recorder_wait_s: float = RECORDER_WAIT_S):
         self.cfg = cfg
         self.with_iq = with_iq
         self.node = Node(z, cfg.name, node_name, run)
@@ -114,7 +114,7 @@ class ProcessingNode:
         rf_keys = {topics.rf(cfg.name, u.name) for u in cfg.units}
         self._subs = [z.declare_subscriber(k, self._on_rf) for k in sorted(rf_keys)]
         # a status sent before the recorder's subscription reaches us would show as a loss
-        self.node.wait_for_recorder(SUBSCRIBER_WAIT_S)
+        self.node.wait_for_recorder(recorder_wait_s)
         self.node.state = "running"
         self.node.publish_status(force=True)
         self._worker = self.node.thread(self._work, "processing")

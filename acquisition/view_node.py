@@ -78,7 +78,7 @@ class LiveView:
             node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
 
 
-def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None, run: str | None = None) -> int:
+def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None, run: str | None = None, recorder_wait_s: float = RECORDER_WAIT_S) -> int:
     stop = stop or threading.Event()
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
@@ -88,7 +88,7 @@ def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, li
         live = LiveView(node, view)
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
         subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), sample.payload.to_bytes())) for k in keys]
-        node.wait_for_recorder(RECORDER_WAIT_S)  # if one is coming: its first status would be lost
+        node.wait_for_recorder(recorder_wait_s)  # if one is coming: its first status would be lost
         node.state = "running"
         try:
             while not stop.wait(0.5):

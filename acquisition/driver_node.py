@@ -92,6 +92,7 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
             # the recorder that is already subscribed.
             if not node.wait_for_subscribers(topics.rf(cfg.name, unit_name), SUBSCRIBER_WAIT_S):
                 node.event("warning", "no_subscriber", f"nobody subscribes to {topics.rf(cfg.name, unit_name)} after {SUBSCRIBER_WAIT_S:g} s; streaming anyway")
+            node.prepare_shared_memory(cfg.sequence.bytes_per_volume)  # not at the first block, while the unit fires
             if unit_settings.is_master:
                 config_bytes = messages.config_frame(node.header("config", topics.config(cfg.name)), session_cfg)
                 queryable = z.declare_queryable(topics.config(cfg.name), lambda q: q.reply(q.key_expr, config_bytes))

@@ -96,6 +96,12 @@ class SharedMemory:
         buf[0:size] = data
         return zenoh.ZBytes(buf)
 
+    def prepare(self, frame_bytes: int) -> None:
+        """Make the pool now (about 0.3 s for 256 MiB), not on the first large frame: a
+        driver's first blocks and its control answers must not wait on it."""
+        if frame_bytes >= SHM_MIN_BYTES:
+            self._ready(frame_bytes)
+
     def _ready(self, size: int) -> bool:
         with self._lock:
             if not self._tried:

@@ -158,6 +158,10 @@ class Node:
         every status would otherwise satisfy the wait before the recorder's link is up."""
         return self.wait_for_subscribers(topics.config(self.session_name), timeout_s)
 
+    def prepare_shared_memory(self, frame_bytes: int) -> None:
+        """Make this node's shared-memory pool before its first frame of ``frame_bytes``."""
+        self._shm.prepare(frame_bytes)
+
     def put(self, key: str, data: bytes) -> None:
         self.publisher(key).put(self._shm.payload(data))
 

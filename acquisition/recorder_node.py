@@ -215,7 +215,7 @@ class Recorder:
             if f.seq in self._config_seqs:
                 return
             self._config_seqs.add(f.seq)
-        self.writer.write_frame(key, data, log_time, f.header["stamp_ns"])
+        self.writer.write_frame(key, data, log_time, f.header["stamp_ns"], f.header)
         self._unflushed += 1
         self._account(key, f, len(data))
         if f.kind == "config" and not self._config_written:

@@ -173,19 +173,21 @@ class FrameWriter:
         state.next_sequence = (state.next_sequence + 1) & 0xFFFFFFFF
         self.messages_written += 1
 
-    def write_frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+    def write_frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int, header: dict | None = None) -> None:
         """Record one frame on ``topic``, its bytes verbatim.
 
         The frame is not checked: a recorder keeps what arrived, bad frames included, and
-        :func:`inspect` counts them. ``data`` is passed to the mcap writer as is (any
-        bytes-like object), so the only copies are the library's own.
+        :func:`inspect` counts them. ``data`` is handed to the kernel as it is (any
+        bytes-like object, not copied). ``header``: the frame's, if the caller decoded it
+        already (else it is parsed here, for the per-topic tally).
         """
         self._check_open()
         self._add(self._channel(topic, 0, topic_names.FRAME_ENCODING), data, log_time_ns, publish_time_ns)
-        try:
-            header = peek_header(data)
-        except FrameError:
-            header = None
+        if header is None:
+            try:
+                header = peek_header(data)
+            except FrameError:
+                header = None
         self._tally.add(topic, topic_names.FRAME_ENCODING, len(data), log_time_ns, header)
 
     def write_message(

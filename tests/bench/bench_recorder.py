@@ -199,7 +199,8 @@ def recorder(n: int, total_bytes: int, directory: Path, tree: Path = REPO) -> di
 
     endpoint, out = free_endpoint(), directory / "recorder.mcap"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    rec = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "record", "--session", SESSION, "--out", str(out), "--listen", endpoint], env=dict(env, PYTHONPATH=str(tree)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # cwd: `python -m` puts the working directory ahead of PYTHONPATH on sys.path
+    rec = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "record", "--session", SESSION, "--out", str(out), "--listen", endpoint], cwd=tree, env=dict(env, PYTHONPATH=str(tree)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     closed: list[int] = []
 
     def on_status(sample) -> None:
@@ -256,7 +257,7 @@ def main(argv=None) -> dict:
     p.add_argument("--frames", type=int, default=300, help="rf frames per unit and run (3.54 MB each)")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--dir", default=None, help="where the files go (default: a temporary directory in the repository, on its disk)")
-    p.add_argument("--against", help="also run the recorder of another checkout (e.g. git worktree add DIR REV) in each run")
+    p.add_argument("--against", help="also run the recorder of another checkout (e.g. git worktree add DIR REV) in each run, the two in turn first")
     p.add_argument("--role", choices=("pub",), help=argparse.SUPPRESS)
     p.add_argument("--unit", help=argparse.SUPPRESS)
     p.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -281,7 +282,8 @@ def main(argv=None) -> dict:
                 write(items, path, window)
                 rates[name].append(window.gb_s())
                 path.unlink()
-            for name, tree in recorders.items():
+            # alternated: the first recorder after the writers above ran slower in every run
+            for name, tree in list(recorders.items())[:: 1 if run % 2 == 0 else -1]:
                 r = recorder(args.frames, int(gb * 1e9), directory, tree)
                 rates[name].append(r["gb_s"])
                 cpu.setdefault(name, []).append(r["cpu_s_per_gb"])

@@ -33,10 +33,13 @@ import numpy as np
 
 try:
     # Same polynomial and value as zlib.crc32, about 10x faster: at 3.5 MB per rf frame
-    # the CRC is most of the cost of a decode.
+    # the CRC is most of the cost of a decode. Its crc32_combine gives the CRC of joined
+    # buffers from theirs, so bytes already checked need not be read again.
     from isal.isal_zlib import crc32 as _crc32
+    from isal.isal_zlib import crc32_combine as _crc32_combine
 except ImportError:  # pragma: no cover - isal is a declared dependency
     _crc32 = zlib.crc32
+    _crc32_combine = None
 
 MAGIC = b"ULAF"
 VERSION = 1
@@ -75,6 +78,12 @@ def crc32(data, start: int = 0) -> int:
     return _crc32(data, start) & 0xFFFFFFFF
 
 
+def crc32_combine(crc1: int, crc2: int, len2: int) -> int | None:
+    """The CRC-32 of A + B from crc1 = CRC of A and crc2 = CRC of B (``len2`` bytes),
+    without reading either; None where isal is missing (zlib has no such call here)."""
+    return None if _crc32_combine is None else _crc32_combine(crc1, crc2, len2) & 0xFFFFFFFF
+
+
 class FrameError(ValueError):
     """A buffer or header that is not a valid frame.
 
@@ -104,12 +113,16 @@ class Frame:
     header : the JSON header, including ``dtype`` and ``shape`` when there is a payload.
     payload : read-only array viewing the decoded buffer (no copy), or None when the frame
         carries no ``dtype``/``shape`` (P = 0).
+    crc32 : CRC-32 of the whole frame's bytes when :func:`decode` checked the payload's
+        (else None): a writer that checksums the frame again takes it from here instead
+        of reading 3.5 MB a second time.
     """
 
     # eq=False: identity equality. Field-wise == would compare arrays element-wise and
     # raise on truth-testing, and a frozen dataclass with a dict field cannot be hashed.
     header: dict
     payload: np.ndarray | None
+    crc32: int | None = None
 
     @property
     def kind(self) -> str:
@@ -265,20 +278,22 @@ def decode(buf: bytes | bytearray | memoryview, verify_crc: bool = True) -> Fram
         ``prod(shape) * itemsize != P``.
     """
     view, header, data_offset, p_len, crc = _parse_prefix(buf)
+    whole = None
     if verify_crc:
         actual = _crc32(view[data_offset:])
         if actual != crc:
             raise FrameError(f"frame: CRC mismatch (header says 0x{crc:08x}, payload gives 0x{actual:08x})", "crc")
+        whole = crc32_combine(crc32(view[:data_offset]), crc, p_len)
     if "dtype" not in header:
-        return Frame(header, None)
+        return Frame(header, None, whole)
     dtype = np.dtype(header["dtype"])
     payload = np.frombuffer(view, dtype, p_len // dtype.itemsize, offset=data_offset).reshape(header["shape"])
     # frombuffer on a bytearray is writable; a decoded frame is a record, not scratch space.
     payload.flags.writeable = False
-    return Frame(header, payload)
+    return Frame(header, payload, whole)
 
 
-def encode(header: dict, payload: np.ndarray | None = None) -> bytes:
+def encode(header: dict, payload: np.ndarray | None = None, payload_crc: int | None = None) -> bytes:
     """Encode one frame.
 
     Parameters
@@ -288,6 +303,9 @@ def encode(header: dict, payload: np.ndarray | None = None) -> bytes:
         copy; the caller's dict is not modified.
     payload : array of a dtype in ALLOWED_DTYPES, any layout (written in C order), or None
         for a frame without payload.
+    payload_crc : the CRC-32 of the payload's bytes in C order, where the caller has
+        just checked it (a unit's block CRC): it is then not computed again. A wrong one
+        makes a frame that every reader rejects.
 
     Returns
     -------
@@ -334,7 +352,8 @@ def encode(header: dict, payload: np.ndarray | None = None) -> bytes:
     # Parse back what will be sent: the same checks as a reader, on the same bytes.
     _parse_header(raw, len(data))
 
-    head = _FIXED.pack(MAGIC, VERSION, 0, len(raw), _crc32(data), len(data))
+    crc = _crc32(data) if payload_crc is None else payload_crc
+    head = _FIXED.pack(MAGIC, VERSION, 0, len(raw), crc, len(data))
     padding = bytes(_padded(FIXED_SIZE + len(raw)) - FIXED_SIZE - len(raw))
     # b"".join copies each part once into the result; measured faster than filling a
     # preallocated bytearray (which zero-fills first): 3.5 MB int16 in ~0.09 vs ~0.14 ms.

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -165,24 +166,26 @@ class FrameWriter:
             )
         return state
 
-    def _add(self, state: _ChannelState, data, log_time_ns: int, publish_time_ns: int) -> None:
+    def _add(self, state: _ChannelState, data, log_time_ns: int, publish_time_ns: int, crc: int | None = None) -> None:
         # MCAP's sequence is a u32 per channel; the frame's own seq stays in its header.
         self._writer.add_message(
-            state.id, log_time=log_time_ns, data=data, publish_time=publish_time_ns, sequence=state.next_sequence
+            state.id, log_time=log_time_ns, data=data, publish_time=publish_time_ns, sequence=state.next_sequence, crc=crc
         )
         state.next_sequence = (state.next_sequence + 1) & 0xFFFFFFFF
         self.messages_written += 1
 
-    def write_frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int, header: dict | None = None) -> None:
+    def write_frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int, header: dict | None = None, crc: int | None = None) -> None:
         """Record one frame on ``topic``, its bytes verbatim.
 
         The frame is not checked: a recorder keeps what arrived, bad frames included, and
         :func:`inspect` counts them. ``data`` is handed to the kernel as it is (any
-        bytes-like object, not copied). ``header``: the frame's, if the caller decoded it
-        already (else it is parsed here, for the per-topic tally).
+        bytes-like object, not copied). ``header`` and ``crc``: the frame's header and the
+        CRC-32 of its bytes, if the caller decoded it already (:class:`recordings.frame.Frame`):
+        the header is then not parsed again for the per-topic tally, nor the bytes read
+        again for the chunk's CRC.
         """
         self._check_open()
-        self._add(self._channel(topic, 0, topic_names.FRAME_ENCODING), data, log_time_ns, publish_time_ns)
+        self._add(self._channel(topic, 0, topic_names.FRAME_ENCODING), data, log_time_ns, publish_time_ns, crc)
         if header is None:
             try:
                 header = peek_header(data)
@@ -237,18 +240,23 @@ class FrameWriter:
         )
         self._session_written = True
 
-    def flush(self, sync: bool = False) -> None:
+    def flush(self, sync: bool = False, background: bool = False) -> None:
         """Write the chunk in progress now (and with ``sync``, to the disk itself).
 
         What a killed writer loses is the chunk in progress; what a power cut loses is
         also what the operating system has not written back. A recorder calls this with
         ``sync`` every ``recording.flush_interval_s``, which bounds both. Each flush ends a
         chunk, so calling it per frame would cost compression and index size.
+
+        ``background``: the sync runs in a thread of this writer while the caller goes on
+        writing (a sync of a second of paper data takes a good part of a second, and a
+        recorder that waited for it would not be writing meanwhile); an error of that
+        sync is raised by a later write, flush or close.
         """
         self._check_open()
         self._writer.flush()
         if sync:
-            self._file.sync()
+            self._file.sync(wait=not background)
 
     def close(self) -> None:
         """Write the last chunk, the per-topic tally (``ulaop.topics``), the summary and
@@ -282,11 +290,16 @@ class _RecordFile:
     def __init__(self, path: Path):
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
         self._position = 0
+        self._syncer: threading.Thread | None = None  # started by the first background sync
+        self._sync_wanted = threading.Event()
+        self._sync_error: OSError | None = None
+        self._closing = False
 
     def write(self, data) -> int:
         return self.writev([data])
 
     def writev(self, buffers) -> int:
+        self._raise_sync_error()
         views = [v for v in (memoryview(b).cast("B") for b in buffers) if len(v)]
         done, i = 0, 0
         try:
@@ -314,11 +327,45 @@ class _RecordFile:
     def flush(self) -> None:
         pass  # unbuffered: every write is with the operating system already
 
-    def sync(self) -> None:
-        os.fdatasync(self._fd) if hasattr(os, "fdatasync") else os.fsync(self._fd)
+    def sync(self, wait: bool = True) -> None:
+        """Everything written so far to the disk; with ``wait=False`` by the background
+        thread (one sync at a time: requests made during a sync are served by the next)."""
+        self._raise_sync_error()
+        if wait:
+            _datasync(self._fd)
+            return
+        if self._syncer is None:
+            self._syncer = threading.Thread(target=self._sync_loop, name="recording-sync", daemon=True)
+            self._syncer.start()
+        self._sync_wanted.set()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._sync_wanted.wait()
+            if self._closing:
+                return
+            self._sync_wanted.clear()
+            try:
+                _datasync(self._fd)
+            except OSError as exc:  # raised by the writer's next call
+                self._sync_error = exc
+                return
+
+    def _raise_sync_error(self) -> None:
+        exc, self._sync_error = self._sync_error, None
+        if exc is not None:
+            raise exc
 
     def close(self) -> None:
+        if self._syncer is not None:
+            self._closing = True
+            self._sync_wanted.set()
+            self._syncer.join()
         os.close(self._fd)
+
+
+def _datasync(fd: int) -> None:
+    os.fdatasync(fd) if hasattr(os, "fdatasync") else os.fsync(fd)
 
 
 # -- reading ---------------------------------------------------------------------------

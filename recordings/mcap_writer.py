@@ -40,7 +40,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC
 
-from recordings.frame import crc32
+from recordings.frame import crc32, crc32_combine
 
 # A message at least this large is handed to the kernel as it is and its chunk is not
 # compressed: channel data and volumes do not compress, and copying them is the cost.
@@ -66,13 +66,14 @@ class _Chunk:
 
     def __init__(self) -> None:
         self.parts: list = []  # bytes-like, in order; their concatenation is the records
+        self.crcs: list[int | None] = []  # per part: its CRC-32 where the caller knew it
         self.tail = bytearray()  # small records since the last large message
         self.size = 0
         self.large = False
         self.start = self.end = 0
         self.index: dict[int, list[tuple[int, int]]] = defaultdict(list)
 
-    def add(self, head: bytes, data, log_time: int, channel_id: int) -> None:
+    def add(self, head: bytes, data, log_time: int, channel_id: int, crc: int | None) -> None:
         if not self.index:
             self.start = self.end = log_time
         self.start, self.end = min(self.start, log_time), max(self.end, log_time)
@@ -80,6 +81,7 @@ class _Chunk:
         self.tail += head
         if len(data) >= LARGE_MESSAGE:
             self.parts += [self.tail, data]
+            self.crcs += [None, crc]
             self.tail = bytearray()
             self.large = True
         else:
@@ -88,6 +90,14 @@ class _Chunk:
 
     def records(self) -> list:
         return [*self.parts, self.tail] if self.tail else list(self.parts)
+
+    def crc(self) -> int:
+        """CRC-32 of the records: a part whose CRC is known is combined in, not read."""
+        crc = 0
+        for part, known in zip(self.records(), [*self.crcs, None]):
+            combined = crc32_combine(crc, known, len(part)) if known is not None else None
+            crc = combined if combined is not None else crc32(part, crc)
+        return crc
 
 
 class McapWriter:
@@ -145,9 +155,11 @@ class McapWriter:
         self._stats.channel_count += 1
         return channel.id
 
-    def add_message(self, channel_id: int, log_time: int, data, publish_time: int, sequence: int = 0) -> None:
+    def add_message(self, channel_id: int, log_time: int, data, publish_time: int, sequence: int = 0, crc: int | None = None) -> None:
         """Add a message to the chunk in progress; ``data`` (any bytes-like object) is
-        held, not copied, until the chunk is written: do not change it before that."""
+        held, not copied, until the chunk is written: do not change it before that.
+        ``crc``: the CRC-32 of ``data`` where the caller has it (a frame whose own CRC was
+        just checked), so that the chunk's CRC need not read a large message again."""
         size = len(data)
         head = _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + size, channel_id, sequence, log_time, publish_time)
         s = self._stats
@@ -155,7 +167,7 @@ class McapWriter:
         s.message_end_time = max(s.message_end_time, log_time)
         s.message_count += 1
         s.channel_message_counts[channel_id] += 1
-        self._chunk.add(head, data, log_time, channel_id)
+        self._chunk.add(head, data, log_time, channel_id, crc)
         if self._chunk.size >= self._chunk_size:
             self.flush()
 
@@ -176,9 +188,7 @@ class McapWriter:
         if not chunk.index:
             return
         records = chunk.records()
-        crc = 0
-        for part in records:
-            crc = crc32(part, crc)
+        crc = chunk.crc()
         compression = self._compression if self._compress is not None and not chunk.large else ""
         body = [self._compress(b"".join(records))] if compression else records
         body_size = sum(len(b) for b in body)

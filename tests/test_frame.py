@@ -281,6 +281,13 @@ def test_decode_can_skip_the_crc_for_bytes_already_checked():
     assert decode(corrupt, verify_crc=False).payload[-1, -1, -1] != RF_ARRAY[-1, -1, -1]
 
 
+def test_a_decoded_frame_carries_the_crc_of_its_whole_bytes_without_a_second_read():
+    event = hand_frame(header_for("event"))
+    assert decode(RF_FRAME).crc32 == zlib.crc32(RF_FRAME)
+    assert decode(event).crc32 == zlib.crc32(event)
+    assert decode(RF_FRAME, verify_crc=False).crc32 is None  # nothing checked, nothing known
+
+
 # --- rejections: fixed part, lengths, padding, CRC ----------------------------------------
 
 

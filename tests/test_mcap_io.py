@@ -7,6 +7,7 @@ SIGKILL in the middle of a session.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -268,6 +269,26 @@ def test_frames_before_a_flush_are_readable_while_the_writer_is_still_open(tmp_p
         assert is_cut(path)
         assert [f.data for f in iter_frames(path)] == frames
     assert not is_cut(path)
+
+
+def test_a_failed_background_sync_is_raised_by_a_later_call_of_the_writer(tmp_path):
+    # A FIFO takes the writes but refuses fdatasync (EINVAL): a real failing sync, no mock.
+    path = tmp_path / "fifo.mcap"
+    os.mkfifo(path)
+    reader = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        w = FrameWriter(path)
+        with pytest.raises(OSError) as info:
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:  # until the sync thread has failed
+                w.flush(sync=True, background=True)
+                time.sleep(0.01)
+        assert info.value.errno == errno.EINVAL
+        with pytest.raises(OSError):
+            w.close()  # its own sync fails the same way; the file is closed all the same
+        assert w.closed
+    finally:
+        os.close(reader)
 
 
 def test_bad_writer_arguments_are_refused_before_the_file_is_touched(tmp_path):

@@ -39,8 +39,9 @@ class _Out:
         return self.buffer.tell()
 
 
-def written(compression: str, messages, chunk_size: int = 1 << 20) -> bytes:
-    """A file of ``messages`` ((topic, log_time, data) in order), one channel per topic."""
+def written(compression: str, messages, chunk_size: int = 1 << 20, crc_of=lambda data: None) -> bytes:
+    """A file of ``messages`` ((topic, log_time, data) in order), one channel per topic;
+    ``crc_of(data)``: the CRC handed to the writer with each message."""
     out = _Out()
     w = McapWriter(out, compression, chunk_size)
     w.start(profile="p", library="test")
@@ -49,7 +50,7 @@ def written(compression: str, messages, chunk_size: int = 1 << 20) -> bytes:
     for topic, t, data in messages:
         if topic not in channels:
             channels[topic] = w.register_channel(topic, "application/x-test", schema if topic == "small" else 0, {"k": topic})
-        w.add_message(channels[topic], t, data, t + 1, sequence=t)
+        w.add_message(channels[topic], t, data, t + 1, sequence=t, crc=crc_of(data))
     w.add_metadata("ulaop.session", {"config": "{}"})
     w.add_attachment(5, 6, "a.txt", "text/plain", b"attached")
     w.finish()
@@ -97,6 +98,29 @@ def test_only_chunks_without_a_large_message_are_compressed_and_each_crc_is_zlib
         kinds.append((large, chunk.compression))
     assert (True, "") in kinds and (False, "zstd") in kinds
     assert all(compression == ("" if large else "zstd") for large, compression in kinds)
+
+
+def test_large_messages_given_with_their_crc_make_the_same_chunk_crcs_as_zlib_over_the_records():
+    def large_only(data):
+        return zlib.crc32(data) if len(data) >= LARGE_MESSAGE else None
+
+    messages = session()
+    data = written("lz4", messages, chunk_size=200_000, crc_of=large_only)
+    assert data == written("lz4", messages, chunk_size=200_000)  # byte for byte as when read
+    chunks = [r for r in StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+    for chunk in chunks:
+        raw = b"".join(_serialized(r) for r in breakup_chunk(chunk, validate_crc=False))
+        assert zlib.crc32(raw) == chunk.uncompressed_crc
+
+
+def test_a_wrong_crc_handed_in_is_used_as_given_so_readers_see_a_chunk_crc_mismatch():
+    # The writer combines the CRC it is given instead of reading the message: a caller
+    # must hand it the CRC of those very bytes (a frame's, just checked), or the chunk is bad.
+    messages = session()[:2]
+    data = written("none", messages, crc_of=lambda d: (zlib.crc32(d) ^ 1) if len(d) >= LARGE_MESSAGE else None)
+    (chunk,) = [r for r in StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+    with pytest.raises(Exception, match="(?i)crc"):
+        breakup_chunk(chunk, validate_crc=True)
 
 
 def test_the_summary_indexes_point_at_their_records_and_the_footer_crc_is_zlibs():

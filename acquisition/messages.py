@@ -62,7 +62,7 @@ def rf_frame(common: dict, block: Block) -> bytes:
         "fs_hz": block.fs_hz,
         "t0_s": block.t0_s,
     }
-    return frame.encode(header, block.data)
+    return frame.encode(header, block.data, payload_crc=block.crc32)  # checked as it arrived
 
 
 def truth_frame(common: dict, volume: int, pose: np.ndarray, rows: np.ndarray) -> bytes:

@@ -125,6 +125,15 @@ class SharedMemory:
         return self._provider is not None and size <= self.pool_bytes // 4
 
 
+def received_bytes(payload: zenoh.ZBytes) -> bytes:
+    """A received payload as bytes, in one copy. A shared-memory payload is copied out with
+    ``bytes(ZShm)``, a single memcpy: ``ZBytes.to_bytes`` zero-fills its new buffer before
+    copying into it, a second pass over 3.5 MB of channel data (measured: 0.44 against
+    0.56 ms per rf frame)."""
+    shm = payload.as_shm()
+    return bytes(shm) if shm is not None else payload.to_bytes()
+
+
 def reachable(listen: tuple[str, ...] | list[str]) -> list[str]:
     """Endpoints another process on this host can connect to, for these listen endpoints."""
     return [re.sub(r"/(0\.0\.0\.0|\[::\]):", "/127.0.0.1:", e) for e in listen]

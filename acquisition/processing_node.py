@@ -27,6 +27,7 @@ import zenoh
 
 from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode, derived_figures
+from acquisition.network import received_bytes
 from acquisition.node import HELD_SEQ, Node, query_config
 from acquisition.pipeline import Pipeline
 from drivers.sync import DEFAULT_MAX_PENDING, Synchronizer
@@ -126,7 +127,7 @@ class ProcessingNode:
         without a word), so every failure is a counted, throttled ``bad_frame``."""
         key = str(sample.key_expr)
         try:
-            self._take_rf(key, sample.payload.to_bytes())
+            self._take_rf(key, received_bytes(sample.payload))
         except Exception as exc:  # noqa: BLE001 - a bug here must not silence the subscription
             self._bad_frame(key, "error", f"{type(exc).__name__}: {exc}")
 

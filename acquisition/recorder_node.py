@@ -40,6 +40,7 @@ from pathlib import Path
 import zenoh
 
 from acquisition.config import ConfigError, SessionConfig
+from acquisition.network import received_bytes
 from acquisition.node import HELD_SEQ, Node, query_config
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
@@ -103,6 +104,14 @@ class _ByteBoundedQueue:
         return self._q.qsize()
 
 
+def _checked(data: bytes) -> frame.Frame | frame.FrameError:
+    """The frame the codec makes of ``data``, or why it rejects it."""
+    try:
+        return frame.decode(data)
+    except frame.FrameError as exc:
+        return exc
+
+
 def _describe_os_error(exc: OSError) -> str:
     name = errno.errorcode.get(exc.errno, "") if exc.errno else ""
     return f"{exc.strerror or exc}" + (f" ({name})" if name else "")
@@ -150,8 +159,10 @@ class Recorder:
             if not self._subscribed:
                 return
             try:
-                data = sample.payload.to_bytes()  # out of shared memory at once; the one copy
-                self._queue.put((str(sample.key_expr), time.time_ns(), data), len(data))
+                data = received_bytes(sample.payload)  # out of shared memory at once; the one copy
+                # checked here, while the bytes are in the cache and this thread would only
+                # wait on the queue, not later by the writer (the CRC releases the GIL)
+                self._queue.put((str(sample.key_expr), time.time_ns(), data, _checked(data)), len(data))
             except BaseException as exc:  # noqa: BLE001 - zenoh would only log it
                 self.node.fail("node_error", f"{self.node.name}: receiving failed: {type(exc).__name__}: {exc}")
 
@@ -175,11 +186,12 @@ class Recorder:
                 with self._write_lock:
                     self._housekeeping()
 
-    def take(self, key: str, log_time: int, data: bytes) -> None:
+    def take(self, key: str, log_time: int, data: bytes, checked: frame.Frame | frame.FrameError | None = None) -> None:
         """Record one frame (and this node's own events raised meanwhile); a storage
-        fault ends the recording. The writer thread's path, safe from any thread."""
+        fault ends the recording. The writer thread's path, safe from any thread.
+        ``checked``: what :func:`_checked` made of ``data``, if that was done already."""
         with self._write_lock:
-            self._guarded(self._take, key, log_time, data)
+            self._guarded(self._take, key, log_time, data, checked)
             self._housekeeping()
 
     def _housekeeping(self) -> None:
@@ -200,13 +212,12 @@ class Recorder:
         except OSError as exc:
             self._end(_describe_os_error(exc))
 
-    def _take(self, key: str, log_time: int, data: bytes) -> None:
+    def _take(self, key: str, log_time: int, data: bytes, checked: frame.Frame | frame.FrameError | None = None) -> None:
         """One frame: checked by the codec, written verbatim, then what derives from it."""
-        try:
-            f = frame.decode(data)
-        except frame.FrameError as exc:
-            self.node.counters[f"bad_frames_{exc.reason}"] += 1
-            self.node.report("warning", "bad_frame", exc.reason, f"{key}: {exc}")
+        f = _checked(data) if checked is None else checked
+        if isinstance(f, frame.FrameError):
+            self.node.counters[f"bad_frames_{f.reason}"] += 1
+            self.node.report("warning", "bad_frame", f.reason, f"{key}: {f}")
             return
         if not self.node.accepts(f.header):
             return
@@ -215,7 +226,7 @@ class Recorder:
             if f.seq in self._config_seqs:
                 return
             self._config_seqs.add(f.seq)
-        self.writer.write_frame(key, data, log_time, f.header["stamp_ns"], f.header)
+        self.writer.write_frame(key, data, log_time, f.header["stamp_ns"], f.header, f.crc32)
         self._unflushed += 1
         self._account(key, f, len(data))
         if f.kind == "config" and not self._config_written:
@@ -266,7 +277,7 @@ class Recorder:
         publish the status."""
         now = time.monotonic()
         if self._unflushed and now - self._flushed_at >= self.flush_interval_s:
-            self.writer.flush(sync=True)
+            self.writer.flush(sync=True, background=True)  # the writer goes on meanwhile
             self._unflushed = 0
             self._flushed_at = now
         elif not self._unflushed:
@@ -322,7 +333,7 @@ class Recorder:
         """A late joiner asks the master's driver for the config it missed."""
         data = query_config(z, self.session_name, 1.0)
         if data is not None:
-            self._queue.put((topics.config(self.session_name), time.time_ns(), data), len(data))
+            self._queue.put((topics.config(self.session_name), time.time_ns(), data, None), len(data))
 
     def _unsubscribe(self) -> None:
         if self._subscribed:

@@ -16,7 +16,7 @@ import threading
 import foxglove
 import foxglove.messages as fm
 
-from acquisition.network import open_session
+from acquisition.network import open_session, received_bytes
 from acquisition.node import Node
 from recordings import frame, topics
 from recordings.viz import MESSAGE_ENCODING, VIZ_TOPICS, viz_messages
@@ -87,7 +87,7 @@ def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, li
         node.counters["port"] = view.port
         live = LiveView(node, view)
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
-        subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), sample.payload.to_bytes())) for k in keys]
+        subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), received_bytes(sample.payload))) for k in keys]
         node.wait_for_recorder(recorder_wait_s)  # if one is coming: its first status would be lost
         node.state = "running"
         try:

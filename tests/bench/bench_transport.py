@@ -81,13 +81,15 @@ def _zenoh_config(endpoint: str, listen: bool, shm: bool):
 def _subscriber(endpoint: str, shm: bool, n: int) -> None:
     import zenoh
 
+    from acquisition.network import received_bytes
+
     with zenoh.open(_zenoh_config(endpoint, True, shm)) as z:
         sub = z.declare_subscriber("bench/rf", zenoh.handlers.FifoChannel(16))
         print("ready", flush=True)
         seqs, nbytes, t0 = [], 0, None
         while len(seqs) < n:
             s = sub.recv()
-            data = s.payload.to_bytes()  # the one copy every consumer pays
+            data = received_bytes(s.payload)  # the one copy every consumer pays
             if t0 is None:
                 t0 = time.perf_counter()
             seqs.append(frame.peek_header(data)["seq"])

@@ -8,7 +8,6 @@ traceback.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import socket
 import sys
@@ -153,7 +152,6 @@ def cmd_acquire(args) -> int:
 def cmd_view(args) -> int:
     from acquisition.view_node import run_view
 
-    _lower_priority(args)
     return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id, args.recorder_wait)
 
 
@@ -224,7 +222,6 @@ def cmd_process(args) -> int:
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
     cfg = load_config(args.config) if args.config else None
     run = args.run_id
-    _lower_priority(args)
     stop = _until_signalled()
     with open_session(args.listen, args.connect, _security(args, cfg)) as z:
         if cfg is None:
@@ -274,23 +271,6 @@ def _endpoints(p: argparse.ArgumentParser, run: bool = True) -> None:
 
 def _recorder_wait(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recorder-wait", type=float, default=5.0, metavar="S", help="wait this long for a recorder before the first status, so that it is recorded (default 5 s; acquire, which starts one, gives 60)")
-
-
-def _niceness(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--nice", type=int, default=0, metavar="N", help="lower this node's CPU priority by N (acquire gives 10: where the cores are few, the drivers and the recorder get them first and this node skips volumes)")
-
-
-def _lower_priority(args) -> None:
-    if args.nice:
-        nice = os.nice(args.nice)  # before any thread starts: threads inherit it
-        # Linux's autogroup scheduling shares the CPU between sessions first, so a process's
-        # nice matters only inside its session: a node that leads its own session (as
-        # acquire starts them) sets the session's nice too, never a terminal's.
-        if os.getsid(0) == os.getpid():
-            try:
-                Path("/proc/self/autogroup").write_text(str(nice))
-            except OSError:
-                pass  # no autogroup scheduling here: the process's nice is what counts
 
 
 def _security(args, cfg=None):
@@ -346,7 +326,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, default=8765, help="0 picks a free port")
     _endpoints(s)
     _recorder_wait(s)
-    _niceness(s)
     s.set_defaults(run=cmd_view)
 
     s = sub.add_parser("replay", help="republish a recording on its zenoh keys")
@@ -367,7 +346,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="live: the session's config file")
     _endpoints(s)
     _recorder_wait(s)
-    _niceness(s)
     s.set_defaults(run=cmd_process)
 
     s = sub.add_parser("report", help="figures and the localization-error table of a processed recording")

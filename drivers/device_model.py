@@ -282,15 +282,20 @@ class SimulatedHardware:
         events = self._events(volume)
         if not self.trigger.wait_fired(events[-1] + 1, timeout_s, self.unit.is_master):
             return None
-        data = np.empty((n_tx, 256, self.sequence.n_samples), np.int16)
-        for i, event in enumerate(events):
-            # A unit fires its own sequence by its own event count; a slave that missed a
-            # trigger thus fires angle i during the master's event i + 1. Past the rendered
-            # volumes the scene loops (a soak session renders a few and plays them on).
-            src_volume = (event // n_tx) % self.rendered.volumes
-            data[i] = self.rendered.rf[self.name][src_volume, i]
+        # A unit fires its own sequence by its own event count; a slave that missed a
+        # trigger thus fires angle i during the master's event i + 1. Past the rendered
+        # volumes the scene loops (a soak session renders a few and plays them on).
+        sources = [(event // n_tx) % self.rendered.volumes for event in events]
+        corrupt = (self.name, volume) in self.faults.corrupt
+        rendered = self.rendered.rf[self.name]
+        if len(set(sources)) == 1 and not corrupt:
+            data = rendered[sources[0]]  # one rendered volume in order: the block as it is, read-only, no copy
+        else:
+            data = np.empty((n_tx, 256, self.sequence.n_samples), np.int16)
+            for i, src_volume in enumerate(sources):
+                data[i] = rendered[src_volume, i]
         crc = crc32(data)
-        if (self.name, volume) in self.faults.corrupt:
+        if corrupt:
             data.reshape(-1).view(np.uint8)[data.nbytes // 2] ^= 0xFF  # damaged after the CRC
         trigger_ns = tuple(self.trigger.trigger_ns(e) for e in events)
         epoch = self.trigger.epoch_ns

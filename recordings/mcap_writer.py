@@ -5,8 +5,10 @@ the chunk buffer, out of it, into the chunk record, out of that), checksums it w
 zlib's CRC and compresses it: for a 3.54 MB rf frame of noise-like int16 that saves
 nothing and ran at 0.3-0.4 of a raw write of the same bytes (docs/benchmarks.md). Here a
 chunk is a list of buffers that the kernel gets in one ``writev``: a large message's
-bytes are never copied or compressed, its CRC is isal's (zlib's value, ~10x faster),
-and only chunks of small messages are compressed. Every record other than the chunk
+bytes are never copied or compressed, its CRC is isal's (zlib's value, ~10x faster) or,
+where the caller hands in the message's CRC (a frame it has just checked), combined
+from that without reading the bytes again, and only chunks of small messages are
+compressed. Every record other than the chunk
 (header, schemas, channels, metadata, indexes, statistics, footer) is serialized by the
 ``mcap`` library's own record classes, so the layout is the library's.
 

@@ -87,6 +87,7 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
         driver, rendered = open_unit(cfg, unit_name, sync_path or default_sync_path(cfg, run))
         node = Node(z, cfg.name, f"driver-{unit_name}", run)
         queryable = None
+        sent = [topics.rf(cfg.name, unit_name)] + ([topics.truth(cfg.name)] if unit_settings.is_master else [])
         try:
             # Before anything is published: the config and the first blocks must reach
             # the recorder that is already subscribed.
@@ -105,17 +106,16 @@ def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_p
                 driver.start()
             node.state = "running"
             code = _stream(driver, node, cfg, unit_settings.is_master, rendered, volumes, stop)
-            sent = [topics.rf(cfg.name, unit_name)] + ([topics.truth(cfg.name)] if unit_settings.is_master else [])
             node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
             return code
-        except (DeviceLost, UnitFault) as exc:
-            node.state = "fault"
-            node.event("error", "unit_lost" if isinstance(exc, DeviceLost) else "unit_fault", str(exc))
-            raise  # exit 1 with the one error line
         except UnitError as exc:
             node.state = "fault"
-            node.event("error", "unit_error", str(exc))
-            raise
+            node.event("error", "unit_lost" if isinstance(exc, DeviceLost) else "unit_fault" if isinstance(exc, UnitFault) else "unit_error", str(exc))
+            # the blocks sent before the fault are the lab's data: they must reach the recorder before this process
+            # (and the shared memory they travel in) is gone
+            node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
+            node.state = "fault"
+            raise  # exit 1 with the one error line
         finally:
             if queryable is not None:
                 queryable.undeclare()

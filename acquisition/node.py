@@ -32,6 +32,7 @@ from recordings import frame, topics
 STATUS_PERIOD_S = 1.0
 THROTTLE_PERIOD_S = 1.0  # at most one event per (code, reason) in this time
 HELD_SEQ = "held_seq:"  # status counter prefix: the last seq of a key a consumer holds
+STOPPED_GRACE_S = 5.0  # after a stop, how long a node still waits for its frames to be held (acquire kills after 10 s)
 
 
 def _matching(pub: zenoh.Publisher) -> bool:
@@ -155,8 +156,12 @@ class Node:
         """Wait until a recorder's subscription has reached this node, so that its first
         status is recorded. Only a whole-session subscriber (a recorder) covers the config
         key: other consumers query the config, and the orchestrator's subscription to
-        every status would otherwise satisfy the wait before the recorder's link is up."""
-        return self.wait_for_subscribers(topics.config(self.session_name), timeout_s)
+        every status would otherwise satisfy the wait before the recorder's link is up.
+        A wait that runs out is said in a warning event (the orchestrator shows it)."""
+        if self.wait_for_subscribers(topics.config(self.session_name), timeout_s):
+            return True
+        self.event("warning", "no_recorder", f"no recorder's subscription reached {self.name} within {timeout_s:g} s; going on (its first status may be missing from the recording)")
+        return False
 
     def prepare_shared_memory(self, frame_bytes: int) -> None:
         """Make this node's shared-memory pool before its first frame of ``frame_bytes``."""
@@ -256,7 +261,8 @@ class Node:
         until the consumers' status shows its last ``seq`` of each key held (counter
         ``held_seq:<key>``): every recorder for every key, every processing node for the
         channel data. A consumer whose token is gone, or whose state is "failed", is not
-        waited for; nor is anyone after ``stop``, ``timeout_s``, or, with no consumer in
+        waited for; nor is anyone after ``timeout_s``, STOPPED_GRACE_S after ``stop`` (an
+        interrupted or failed session still keeps what was sent), or, with no consumer in
         the session, ``linger_s``. Returns the consumers that failed meanwhile.
         """
         if not last:
@@ -293,13 +299,17 @@ class Node:
         s = self.session_name
         subs = [self.z.declare_subscriber(topics.status(s, "*"), on_status), self.z.liveliness().declare_subscriber(topics.alive(s, "*", "*"), on_alive, history=True)]
         t0 = time.monotonic()
+        deadline = t0 + timeout_s
         try:
-            while not stop.wait(0.05):
+            while time.monotonic() < deadline:
+                if stop.is_set():
+                    deadline = min(deadline, time.monotonic() + STOPPED_GRACE_S)
+                time.sleep(0.05)
                 elapsed = time.monotonic() - t0
                 active = [c for c in list(consumers) if states.get(c) != "failed" and any(waits_for(c, k) for k in last)]
                 if active and all(held.get((c, k), -1) >= seq for c in active for k, seq in last.items() if waits_for(c, k)):
                     break
-                if (not active and elapsed > linger_s) or elapsed > timeout_s:
+                if not active and elapsed > linger_s:
                     break
         finally:
             for sub in subs:

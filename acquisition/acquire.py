@@ -42,6 +42,7 @@ from recordings import frame, topics
 from recordings.storage import check_fits
 
 STARTUP_TIMEOUT_S = 60.0
+STARTUP_MARGIN_S = 20.0  # a consumer may wait STARTUP_TIMEOUT_S for the recorder's link, then starts: wait that much longer for it
 DRAIN_TIMEOUT_S = 60.0  # after the drivers finish, how long the recorder may take to catch up
 PROCESSING_FINISH_S = 600.0  # for the processing node's queued volumes and last ensemble
 FAILED_FINISH_S = 5.0  # after a failure, what a node still finishing gets before it is stopped
@@ -178,9 +179,9 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
                 children.spawn("processing", common + ["process", "--config", str(config_path), "--recorder-wait", str(STARTUP_TIMEOUT_S)] + endpoints)
             failure = _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs, "the recorder")
             if failure is None and view_port is not None:
-                failure = _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S, procs, "the live view")
+                failure = _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S + STARTUP_MARGIN_S, procs, "the live view")
             if failure is None and cfg.processing.enabled:
-                failure = _wait_for(lambda: "processing" in watch.alive and watch.state("processing") is not None, STARTUP_TIMEOUT_S, procs, "the processing node")
+                failure = _wait_for(lambda: "processing" in watch.alive and watch.state("processing") is not None, STARTUP_TIMEOUT_S + STARTUP_MARGIN_S, procs, "the processing node")
             if failure is None:
                 reset_shared(sync)
                 for u in sorted(cfg.units, key=lambda u: u.is_master):  # the slave first

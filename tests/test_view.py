@@ -63,9 +63,11 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
             replay = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
             assert replay.wait(timeout=120) == 0, replay.stderr
             got: dict[str, list[bytes]] = {}
-            want = sum(len(recorded.get(t, [])) for t in wanted.values())
+            def complete() -> bool:  # the view's own events come too: counted per topic, not in all
+                return all(len(got.get(t, [])) >= len(recorded[t]) for t in (MIP_XY, POSE)) and set(recorded.get(LOG, [])) <= set(got.get(LOG, []))
+
             deadline = time.monotonic() + 30
-            while sum(map(len, got.values())) < want and time.monotonic() < deadline:
+            while not complete() and time.monotonic() < deadline:
                 try:
                     msg = ws.recv(timeout=5)
                 except TimeoutError:

@@ -16,6 +16,7 @@ import zenoh
 
 from acquisition import network
 from acquisition.network import SharedMemory, open_session
+from recordings import topics
 from tests.nodes import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -90,3 +91,35 @@ def test_a_stopped_consumer_reads_every_frame_as_it_was_sent():
         finally:
             consumer.kill()
     assert [int(v) for v in out.split()] == list(range(FRAMES))
+
+
+def test_a_stopped_publisher_still_waits_for_its_consumers_to_hold_what_it_sent(monkeypatch, session):
+    """A driver stopped by acquire (or whose unit faulted) must not leave while its last
+    frames sit unread in its pool; but it leaves STOPPED_GRACE_S after the stop at most."""
+    from acquisition import node as node_module
+    from acquisition.node import HELD_SEQ, Node
+
+    monkeypatch.setattr(node_module, "STOPPED_GRACE_S", 2.0)
+    ep = free_endpoint()
+    key = topics.rf(session, "A")
+    with open_session([ep]) as zp, open_session(connect=[ep]) as zc:
+        publisher, recorder = Node(zp, session, "driver-A", "run-1"), Node(zc, session, "recorder", "run-1")
+        stop = threading.Event()
+        stop.set()  # the stop came before the wait
+
+        def hold_later() -> None:
+            time.sleep(0.8)
+            recorder.counters[HELD_SEQ + key] = 0
+            recorder.publish_status(force=True)
+
+        holder = threading.Thread(target=hold_later)
+        holder.start()
+        t0 = time.monotonic()
+        publisher.wait_delivered({key: 0}, stop, linger_s=0.5, timeout_s=60.0)
+        assert 0.8 <= time.monotonic() - t0 < 2.0  # until the recorder held it
+        holder.join()
+        t0 = time.monotonic()
+        publisher.wait_delivered({key: 1}, stop, linger_s=0.5, timeout_s=60.0)  # never held
+        assert 2.0 <= time.monotonic() - t0 < 5.0  # the grace, not the 60 s timeout
+        publisher.close()
+        recorder.close()

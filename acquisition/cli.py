@@ -16,15 +16,15 @@ import time
 import traceback
 from pathlib import Path
 
-from acquisition.config import ConfigError, acquisition_mode, builtin_config_path, derived_figures, expected_recording_bytes, load_config, load_network
-from acquisition.errors import RunFailure, UsageError
+from acquisition.config import COMPRESSIONS, UNIT_NAMES, ConfigError, acquisition_mode, builtin_config_path, builtin_configs, derived_figures, expected_recording_bytes, load_config, load_network, resolve_config
+from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.network import NetworkError
 from recordings.mcap_io import RecordingError
 from drivers.interface import UnitError
 from recordings.frame import FrameError
 from recordings.storage import DiskSpaceError, check_fits, free_bytes
 
-BAD_INPUT, RUNTIME_FAILURE = 2, 1
+BAD_INPUT, RUNTIME_FAILURE, INTERRUPTED = 2, 1, 130  # 130: 128 + SIGINT, as a shell reports Ctrl-C
 
 
 CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
@@ -280,56 +280,87 @@ def _security(args, cfg=None):
     return cfg.network if cfg is not None else None
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ulaop-stream")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
+
+
+def cmd_configs(args) -> int:
+    for name in builtin_configs():
+        path = builtin_config_path(name)
+        cfg = load_config(path)
+        fig = derived_figures(cfg)
+        print(f"{name:8s} {cfg.volumes} volumes of {cfg.sequence.n_tx} transmits at {fig['volume_rate_hz']:.0f} volumes/s, {_si(fig['session_bytes'], 'B')} of channel data  {path}")
+    return 0
+
+
+CONFIG_HELP = "a session config (TOML file), or the name of a shipped one (ulaop configs lists them)"
+RECORDING_HELP = "an MCAP recording of a session"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ulaop", description="Acquisition and streaming for two synchronized ULA-OP 256 units.")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="verb", required=True)
+    p.add_argument("--version", action="version", version=f"ulaop {_version()}")
+    p.add_argument("--debug", action="store_true", help="show tracebacks (also accepted after the verb)")
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    s = sub.add_parser("validate", help="check a config and print the derived figures")
-    s.add_argument("config")
+    def verb(name: str, summary: str, description: str | None = None) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=summary, description=description or summary, parents=[debug])
+
+    s = verb("configs", "list the shipped session configs")
+    s.set_defaults(run=cmd_configs)
+
+    s = verb("validate", "check a config and print the derived figures")
+    s.add_argument("config", help=CONFIG_HELP)
     s.add_argument("--out", default="out", help="where the session would be recorded: its expected size must fit there (default out/, acquire's)")
     s.set_defaults(run=cmd_validate)
 
-    s = sub.add_parser("simulate", help="render a simulated session to frame files (no zenoh)")
-    s.add_argument("config")
-    s.add_argument("--out", required=True)
+    s = verb("simulate", "render a simulated session to frame files (no zenoh)")
+    s.add_argument("config", help=CONFIG_HELP)
+    s.add_argument("--out", required=True, help="the directory for the frame files")
     s.set_defaults(run=cmd_simulate)
 
-    s = sub.add_parser("driver", help="one unit's driver node")
-    s.add_argument("config")
-    s.add_argument("--unit", required=True, choices=("A", "B"))
+    s = verb("driver", "one unit's driver node", "One unit's driver node: configures the unit, streams its blocks on the session's rf key (acquire starts two).")
+    s.add_argument("config", help=CONFIG_HELP)
+    s.add_argument("--unit", required=True, choices=UNIT_NAMES, help="which unit of the config")
     s.add_argument("--volumes", type=int, help="acquire only the first N volumes")
     s.add_argument("--sync", help="file carrying the simulated trigger line between the two driver processes")
     _endpoints(s)
     s.set_defaults(run=cmd_driver)
 
-    s = sub.add_parser("record", help="recorder node: a session's frames into MCAP")
-    s.add_argument("--session", required=True)
-    s.add_argument("--out", required=True)
-    s.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4")
+    s = verb("record", "recorder node: a session's frames into MCAP")
+    s.add_argument("--session", required=True, help="the session name whose keys are recorded")
+    s.add_argument("--out", required=True, help="the MCAP file to write")
+    s.add_argument("--compression", choices=COMPRESSIONS, default="lz4", help="chunk compression of the small topics (default lz4; channel data is stored as is)")
     s.add_argument("--flush-interval", type=float, default=1.0, metavar="S", help="close the chunk in progress and sync it to disk at least this often (default 1 s: what a crash may lose)")
     s.add_argument("--force", action="store_true", help="overwrite an existing file")
     _endpoints(s)
     s.set_defaults(run=cmd_record)
 
-    s = sub.add_parser("acquire", help="run an acquisition session: drivers, recorder, progress")
-    s.add_argument("config")
+    s = verb("acquire", "run an acquisition session: drivers, recorder, progress", "Run an acquisition session: the recorder, the processing node, the live view and both drivers as child processes, with progress and a summary. Ctrl-C stops it and closes the recording (exit 130).")
+    s.add_argument("config", help=CONFIG_HELP)
     s.add_argument("--out", help="the MCAP recording (default out/<session>-<time>.mcap)")
     s.add_argument("--volumes", type=int, help="acquire only the first N volumes")
     s.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT", help="also serve the live view to Foxglove on ws://127.0.0.1:PORT (default 8765)")
     _endpoints(s)
     s.set_defaults(run=cmd_acquire)
 
-    s = sub.add_parser("view", help="live view of a session for Foxglove (WebSocket server): MIPs, motion, localizations, events")
-    s.add_argument("--session", required=True)
+    s = verb("view", "live view of a session for Foxglove (WebSocket server): MIPs, motion, localizations, events")
+    s.add_argument("--session", required=True, help="the session to show")
     s.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback only)")
     s.add_argument("--port", type=int, default=8765, help="0 picks a free port")
     _endpoints(s)
     _recorder_wait(s)
     s.set_defaults(run=cmd_view)
 
-    s = sub.add_parser("replay", help="republish a recording on its zenoh keys")
-    s.add_argument("file")
+    s = verb("replay", "republish a recording on its zenoh keys")
+    s.add_argument("file", help=RECORDING_HELP)
     pace = s.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="speed factor on the recorded timing (default 1)")
     pace.add_argument("--max", action="store_true", help="as fast as the consumers take it")
@@ -338,42 +369,56 @@ def build_parser() -> argparse.ArgumentParser:
     _endpoints(s, run=False)  # a replay is of the recorded run
     s.set_defaults(run=cmd_replay)
 
-    s = sub.add_parser("process", help="processing node on a live session (--session S | --config CONFIG), or --from IN.mcap --out OUT.mcap offline")
-    s.add_argument("--from", dest="from_file", metavar="IN.mcap")
-    s.add_argument("--out")
+    s = verb("process", "processing node on a live session (--session S | --config CONFIG), or --from IN.mcap --out OUT.mcap offline")
+    s.add_argument("--from", dest="from_file", metavar="IN.mcap", help="offline: the recording to reprocess")
+    s.add_argument("--out", help="offline: the MCAP file of the results (with the raw data)")
     s.add_argument("--iq", action="store_true", help="also publish/write the IQ volumes")
     s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
-    s.add_argument("--config", help="live: the session's config file")
+    s.add_argument("--config", help="live: " + CONFIG_HELP)
     _endpoints(s)
     _recorder_wait(s)
     s.set_defaults(run=cmd_process)
 
-    s = sub.add_parser("report", help="figures and the localization-error table of a processed recording")
-    s.add_argument("file")
-    s.add_argument("--out", required=True)
+    s = verb("report", "figures and the localization-error table of a processed recording")
+    s.add_argument("file", help="a processed recording (acquire's with processing, or process --from's)")
+    s.add_argument("--out", required=True, help="the directory for index.md and the figures")
     s.set_defaults(run=cmd_report)
 
-    s = sub.add_parser("info", help="topics, counts, duration, config, losses of a recording")
-    s.add_argument("file")
+    s = verb("info", "topics, counts, duration, config, losses of a recording")
+    s.add_argument("file", help=RECORDING_HELP)
     s.add_argument("--check", action="store_true", help="read every frame and check its CRC and seq (default: the summary's tally, at once; a cut file is always read)")
     s.set_defaults(run=cmd_info)
 
-    s = sub.add_parser("repair", help="rewrite a cut recording (crash, full disk) as a valid indexed file")
-    s.add_argument("file")
+    s = verb("repair", "rewrite a cut recording (crash, full disk) as a valid indexed file")
+    s.add_argument("file", help="the cut recording")
     s.add_argument("--out", help="default: FILE.repaired.mcap")
     s.set_defaults(run=cmd_repair)
 
-    s = sub.add_parser("export", help="export a recording (HDF5, USTB UFF channel data layout)")
-    s.add_argument("file")
-    s.add_argument("--format", choices=("h5",), default="h5")
-    s.add_argument("out")
+    s = verb("export", "export a recording (HDF5, USTB UFF channel data layout)")
+    s.add_argument("file", help=RECORDING_HELP)
+    s.add_argument("--format", choices=("h5",), default="h5", help="h5: HDF5 in USTB's UFF layout (default)")
+    s.add_argument("--out", required=True, help="the file to write")
     s.set_defaults(run=cmd_export)
 
-    s = sub.add_parser("demo", help="the main job: a simulated two-unit session of the paper's scene")
-    s.add_argument("--out", default="out/demo")
+    s = verb("demo", "the main job: a simulated two-unit session of the paper's scene")
+    s.add_argument("--out", default="out/demo", help="the directory for the recording and the report (default out/demo)")
     s.add_argument("--config", help=argparse.SUPPRESS)  # a smaller session, for tests
     s.set_defaults(run=cmd_demo)
     return p
+
+
+def _outcome(exc: BaseException, verb: str) -> tuple[int, str]:
+    """The exit code and the one error line of a verb that raised ``exc``."""
+    if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+        return INTERRUPTED, str(exc) or "interrupted"
+    if isinstance(exc, (ConfigError, DiskSpaceError, FrameError, NetworkError, RecordingError, UsageError)):
+        return BAD_INPUT, str(exc)
+    if isinstance(exc, (RunFailure, UnitError)):
+        return RUNTIME_FAILURE, str(exc)
+    if isinstance(exc, OSError):
+        return RUNTIME_FAILURE, f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")
+    first = str(exc).splitlines()[0] if str(exc) else ""  # a bug or an unexpected library error: still one line
+    return RUNTIME_FAILURE, f"{verb}: unexpected {type(exc).__name__}: {first} (run with --debug for the traceback)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -383,19 +428,15 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse prints its own usage line
         return BAD_INPUT if exc.code else 0
     try:
+        if getattr(args, "config", None):
+            args.config = str(resolve_config(args.config))
         return args.run(args)
-    except (ConfigError, DiskSpaceError, FrameError, NetworkError, RecordingError, UsageError) as exc:
-        code, message = BAD_INPUT, str(exc)
-    except (RunFailure, UnitError) as exc:
-        code, message = RUNTIME_FAILURE, str(exc)
-    except KeyboardInterrupt:
-        code, message = RUNTIME_FAILURE, "interrupted"
-    except OSError as exc:
-        code, message = RUNTIME_FAILURE, f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")
-    except Exception as exc:  # a bug or an unexpected library error: still one line
-        code, message = RUNTIME_FAILURE, f"{args.verb}: unexpected {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''} (run with --debug for the traceback)"
-    if args.debug:
-        traceback.print_exc()
+    except BaseException as exc:  # noqa: BLE001 - every failure becomes one line and an exit code
+        if isinstance(exc, SystemExit):
+            raise
+        code, message = _outcome(exc, args.verb)
+        if args.debug:
+            traceback.print_exception(exc)
     print(f"error: {message}", file=sys.stderr)
     return code
 

@@ -352,6 +352,22 @@ def builtin_config_path(name: str) -> Path:
     return Path(str(resources.files("acquisition.configs").joinpath(f"{name}.toml")))
 
 
+def builtin_configs() -> list[str]:
+    """The names of the configs shipped with the package."""
+    return sorted(Path(str(f)).stem for f in resources.files("acquisition.configs").iterdir() if str(f).endswith(".toml"))
+
+
+def resolve_config(arg: str | Path) -> Path:
+    """A config argument as a path: a file, else the shipped config of that name
+    (``paper``, not ``paper.toml``: a path that is missing stays an error)."""
+    path = Path(arg)
+    if path.exists() or path.suffix or path.name != str(arg):
+        return path
+    if str(arg) in builtin_configs():
+        return builtin_config_path(str(arg))
+    raise ConfigError("file", f"no such file, nor a shipped config (those are: {', '.join(builtin_configs())})", str(arg))
+
+
 def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     try:
         raw = tomllib.loads(text)

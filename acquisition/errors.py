@@ -1,7 +1,8 @@
 """The errors the ``ulaop`` command turns into exit codes (SPEC section 8).
 
 :class:`UsageError` is bad input (exit 2); :class:`RunFailure` a failure at run time
-(exit 1). Either way the command prints one ``error:`` line with the message.
+(exit 1); :class:`Interrupted` the operator's Ctrl-C (exit 130). Either way the command
+prints one ``error:`` line with the message.
 """
 
 from __future__ import annotations
@@ -13,3 +14,7 @@ class UsageError(ValueError):
 
 class RunFailure(RuntimeError):
     """A session or node that failed while running: a unit lost, a recording stopped."""
+
+
+class Interrupted(RunFailure):
+    """The operator stopped a session (Ctrl-C): exit 130, what was recorded is kept."""

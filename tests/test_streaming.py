@@ -215,7 +215,7 @@ def test_a_bad_recording_is_a_one_line_error_with_exit_2(tmp_path, env, verb, co
         bad.write_bytes(b"\x89MCAP0\r\n\x01\x00")
     else:
         bad.write_bytes(content)
-    args = {"info": [], "replay": ["--max", "--listen", free_endpoint()], "export": ["--format", "h5", str(tmp_path / "x.h5")]}[verb]
+    args = {"info": [], "replay": ["--max", "--listen", free_endpoint()], "export": ["--format", "h5", "--out", str(tmp_path / "x.h5")]}[verb]
     p = ulaop(verb, str(bad), *args, env=env)
     _, stderr = p.communicate(timeout=60)
     lines = stderr.strip().splitlines()
@@ -226,7 +226,7 @@ def test_exported_uff_equals_the_recorded_channel_data_in_element_order(tmp_path
     pyuff = pytest.importorskip("pyuff_ustb")
     out = acquire(tmp_path, session, env, "e.mcap")
     h5 = tmp_path / "e.h5"
-    e = ulaop("export", str(out), "--format", "h5", str(h5), env=env)
+    e = ulaop("export", str(out), "--format", "h5", "--out", str(h5), env=env)
     assert e.wait(timeout=120) == 0, e.stderr
 
     cfg = load_config(session_config(tmp_path, session))
@@ -251,7 +251,7 @@ def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env,
     wait_until(lambda: out.exists() and out.stat().st_size > 1_000_000, 120, f"{out} to grow past 1 MB", interval_s=0.1)
     p.send_signal(signal.SIGINT)  # what Ctrl-C at the terminal sends
     _, stderr = p.communicate(timeout=120)
-    assert p.returncode == 1 and "interrupted" in stderr
+    assert p.returncode == 130 and "interrupted" in stderr  # 128 + SIGINT, as a shell reports it
     info = inspect(out)
     assert not info.cut
     rf = info.topics[topics.rf(session, "A")]

@@ -31,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 from acquisition.config import SessionConfig, expected_recording_bytes
-from acquisition.errors import RunFailure, UsageError
+from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.messages import new_run_id
 from acquisition.network import open_session, reachable
 from acquisition.node import HELD_SEQ, Node, live_nodes
@@ -205,7 +205,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             sync.unlink(missing_ok=True)
             _summary(out, watch, cfg.name)
     if failure is not None:
-        raise RunFailure(failure[1])
+        raise (Interrupted if failure[0] == "interrupted" else RunFailure)(failure[1])
     return 0
 
 

@@ -26,7 +26,10 @@ def cache_root(configured: str | None = None) -> Path:
     if configured:
         return Path(configured).expanduser()
     env = os.environ.get("ULAOP_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "ulaop-stream"
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")  # the XDG base directory spec: only an absolute path counts
+    return (Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache") / "ulaop-stream"
 
 
 def physics_key(physics: SessionPhysics) -> str:

@@ -22,6 +22,7 @@ from collections import Counter
 
 import usb.core
 import usb.util
+from usb.backend.libusb1 import LIBUSB_ERROR_NO_DEVICE, LIBUSB_ERROR_PIPE
 
 from drivers import safety
 from drivers import usb_protocol as proto
@@ -79,7 +80,14 @@ class UsbUnit(UnitDriver):
                 self._dev.detach_kernel_driver(proto.INTERFACE)
         except NotImplementedError:
             pass  # a platform without kernel drivers to detach
-        self._dev.set_configuration()
+        # A device the kernel enumerated is configured already; setting it again resets
+        # its endpoints, and fails while another program has an interface claimed.
+        try:
+            configured = self._dev.get_active_configuration().bConfigurationValue == proto.CONFIGURATION
+        except usb.core.USBError:  # "Configuration not set": an unconfigured device
+            configured = False
+        if not configured:
+            self._dev.set_configuration(proto.CONFIGURATION)
         usb.util.claim_interface(self._dev, proto.INTERFACE)
 
     def _reconnect(self) -> None:
@@ -105,9 +113,9 @@ class UsbUnit(UnitDriver):
     def _recover(self, exc: usb.core.USBError) -> None:
         """Put the link right after ``exc`` and raise :class:`_Recovered`, or re-raise."""
         code = exc.errno
-        if code == errno.ENODEV or exc.backend_error_code == -4:
+        if code == errno.ENODEV or exc.backend_error_code == LIBUSB_ERROR_NO_DEVICE:
             self._reconnect()
-        elif code == errno.EPIPE or exc.backend_error_code == -9:
+        elif code == errno.EPIPE or exc.backend_error_code == LIBUSB_ERROR_PIPE:
             self.link_counters["stalls"] += 1
             self._dev.clear_halt(proto.EP_DATA_IN)
         else:
@@ -138,7 +146,7 @@ class UsbUnit(UnitDriver):
             try:
                 self._dev.ctrl_transfer(proto.REQUEST_OUT, request, 0, 0, data, COMMAND_TIMEOUT_MS)
             except usb.core.USBError as exc:
-                if exc.errno == errno.EPIPE or exc.backend_error_code == -9:
+                if exc.errno == errno.EPIPE or exc.backend_error_code == LIBUSB_ERROR_PIPE:
                     raise self._refusal() from None  # the unit refused the command
                 self._recover(exc)
 

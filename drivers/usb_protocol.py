@@ -30,6 +30,7 @@ VENDOR_ID = 0x1209
 PRODUCT_ID = 0x0256
 MANUFACTURER = "MSD Lab, University of Florence"
 PRODUCT = "ULA-OP 256"
+CONFIGURATION = 1  # bConfigurationValue of the one configuration
 INTERFACE = 0
 EP_DATA_IN = 0x81
 MAX_PACKET = 1024  # USB 3.0 SuperSpeed bulk

@@ -20,6 +20,7 @@ from types import SimpleNamespace
 import usb.backend
 import usb.core
 import usb.util
+from usb.backend.libusb1 import LIBUSB_ERROR_NO_DEVICE, LIBUSB_ERROR_PIPE
 
 from drivers import usb_protocol as proto
 from drivers.device_model import EndpointStall, LinkDown, SimulatedHardware
@@ -27,8 +28,8 @@ from drivers.interface import DeviceLost, UnitError, UnitState
 
 # libusb's error codes, as its pyusb backend reports them
 _TIMEOUT = ("Operation timed out", -7, errno.ETIMEDOUT)
-_PIPE = ("Pipe error", -9, errno.EPIPE)
-_NO_DEVICE = ("No such device (it may have been disconnected)", -4, errno.ENODEV)
+_PIPE = ("Pipe error", LIBUSB_ERROR_PIPE, errno.EPIPE)
+_NO_DEVICE = ("No such device (it may have been disconnected)", LIBUSB_ERROR_NO_DEVICE, errno.ENODEV)
 _GET_DESCRIPTOR, _STRING = 0x06, 0x03
 _LANGID_EN_US = 0x0409
 _BUS = 3  # where the virtual units sit
@@ -47,6 +48,8 @@ class VirtualUnit:
         self.port = port
         self.address = port + 1
         self.generation = 0  # counts enumerations: a handle from before a replug is dead
+        self.configuration = proto.CONFIGURATION  # the kernel configures a device it enumerates
+        self.set_configurations = 0  # SET_CONFIGURATION requests seen (each resets the endpoints)
         self.halted = False
         self.last_error = b""
         self._segments: list[memoryview] = []  # the record being sent: header + tables, payload
@@ -195,7 +198,7 @@ class VirtualBus(usb.backend.IBackend):
     def open_device(self, dev: VirtualUnit):
         if not dev.present:
             raise _error(_NO_DEVICE)
-        return SimpleNamespace(unit=dev, generation=dev.generation, configuration=1)
+        return SimpleNamespace(unit=dev, generation=dev.generation, configuration=dev.configuration)
 
     def _live(self, handle) -> VirtualUnit:
         unit = handle.unit
@@ -207,8 +210,9 @@ class VirtualBus(usb.backend.IBackend):
         pass
 
     def set_configuration(self, handle, config_value) -> None:
-        self._live(handle)
-        handle.configuration = config_value
+        unit = self._live(handle)
+        unit.configuration = handle.configuration = config_value
+        unit.set_configurations += 1
 
     def get_configuration(self, handle) -> int:
         self._live(handle)

@@ -41,6 +41,20 @@ def test_a_unit_missing_from_the_bus_is_named_by_its_serial(bus):
         UsbUnit("A", "SN-X", backend=bus)
 
 
+def test_a_configured_unit_is_claimed_without_a_new_set_configuration(bus):
+    """The kernel configures a device it enumerates; SET_CONFIGURATION again would reset
+    its endpoints (and fail while another program holds an interface)."""
+    configured, fresh = bus.units
+    fresh.configuration = 0  # e.g. a device no kernel driver configured
+    a, b = UsbUnit("A", "SN-A", backend=bus), UsbUnit("B", "SN-B", backend=bus)
+    try:
+        assert configured.set_configurations == 0
+        assert fresh.set_configurations == 1 and fresh.configuration == proto.CONFIGURATION
+    finally:
+        a.close()
+        b.close()
+
+
 def test_libusb_from_the_wheel_loads_and_finds_no_unit_on_this_machine():
     # The real libusb path (libusb-package): nothing from the system, and no unit here.
     with pytest.raises(DeviceLost, match="serial 'UO256-LAB-1' on the USB bus"):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from processing.transforms import apply_pose, pose_matrix
+from processing.transforms import pose_matrix
 
 TREMOR_BAND_HZ = (8.0, 12.0)
 DRIFT_BAND_HZ = (0.1, 1.5)
@@ -72,11 +72,6 @@ def handheld_poses(
 def static_poses(n: int) -> np.ndarray:
     """Zero motion: identity poses [n, 4, 4]."""
     return np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-
-
-def peak_displacement(poses: np.ndarray, point_m: np.ndarray) -> float:
-    """max_k |M_k p - p|: how far the probe motion moves a fixed point."""
-    return max(float(np.linalg.norm(apply_pose(m, point_m[None])[0] - point_m)) for m in poses)
 
 
 def _band_limited(rng: np.random.Generator, n: int, dt: float, band_hz: tuple[float, float]) -> np.ndarray:

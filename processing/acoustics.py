@@ -162,17 +162,6 @@ def event_duration_s(directions: np.ndarray, element_pos_m: np.ndarray, sound_sp
     return t_end_s - earliest_fire
 
 
-def element_directivity(cos_theta: np.ndarray, element_width_m: float, wavelength: float) -> np.ndarray:
-    """Far-field amplitude directivity of a square element in a soft baffle.
-
-    ``cos(theta) * sinc(w sin(theta) / lambda)`` (Selfridge et al., Appl. Phys. Lett. 37,
-    1980, soft-baffle piston; numpy's sinc includes the pi).
-    """
-    cos_theta = np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0)
-    sin_theta = np.sqrt(1.0 - cos_theta**2)
-    return cos_theta * np.sinc(element_width_m * sin_theta / wavelength)
-
-
 def transmit_field_factor(
     points_m: np.ndarray,
     directions: np.ndarray,

@@ -44,7 +44,6 @@ from scipy.spatial import cKDTree
 
 from processing import acoustics
 from processing.beamform import VolumeGrid
-from processing.transforms import apply_pose
 
 DEFAULT_THRESHOLD = 5.0  # x noise RMS: 14 dB, false alarms exp(-25) = 1.4e-11 per voxel
 DEFAULT_ISOLATION_M = 1.0e-3  # about one lateral PSF width (0.9-1.3 mm) and the axial one (0.9 mm)
@@ -259,14 +258,4 @@ def localize_bubbles(
     scale = 1.0 if directions is None or element_pos_m is None else acoustics.axial_scale(out[:, :3], directions, element_pos_m, f_number)
     out[:, 2] += offset / scale
     out[:, 3] = fit[:, 3]
-    return out
-
-
-def to_reference_frame(localizations: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Localizations [N, >= 3] of a volume mapped to the reference frame by its motion
-    estimate [4, 4] (SPEC section 1: p_ref = M @ [x, y, z, 1]), float32 of the same shape;
-    columns after x, y, z (the amplitude) are copied unchanged."""
-    loc = np.asarray(localizations)
-    out = np.array(loc, dtype=np.float32)
-    out[:, :3] = apply_pose(pose, loc[:, :3])
     return out

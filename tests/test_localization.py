@@ -11,15 +11,14 @@ from drivers.settings import SimSettings
 from drivers.simulator import SessionPhysics
 from processing import acoustics
 from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
+from processing.motion import map_to_reference
 from processing.localization import (
     DEFAULT_THRESHOLD,
     localize_bubbles,
     noise_rms,
     onset_offset_m,
-    to_reference_frame,
 )
 from processing.superres import accumulate, fine_grid, max_intensity_projections
-from processing.transforms import apply_pose, pose_matrix
 
 C, F0, CYCLES = 1540.0, 3.7e6, 3
 WAVELENGTH = C / F0
@@ -140,15 +139,13 @@ def test_onset_of_the_known_pulse_envelope_gives_the_centre():
 
 
 def test_localizations_map_to_the_reference_frame_through_the_motion_matrix():
-    loc = np.array([[0.001, -0.002, 0.02, 7.0], [0.0, 0.0, 0.015, 3.0]], np.float32)
-    pose = pose_matrix([0.01, -0.02, 0.03], [1e-4, -2e-4, 3e-4])
-    ref = to_reference_frame(loc, pose)
-    assert ref.dtype == np.float32
-    np.testing.assert_allclose(ref[:, :3], apply_pose(pose, loc[:, :3]), atol=5e-9)
-    np.testing.assert_array_equal(ref[:, 3], loc[:, 3])
-    shifted = to_reference_frame(loc[:, :3], pose_matrix([0.0, 0.0, 0.0], [1e-3, 0.0, 0.0]))
-    assert shifted.shape == (2, 3)
-    np.testing.assert_allclose(shifted[:, 0], loc[:, 0] + 1e-3, atol=5e-9)
+    pts = np.array([[0.001, -0.002, 0.02], [0.0, 0.0, 0.015]])
+    m = np.eye(4)
+    m[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # 90 degrees about z
+    m[:3, 3] = [1e-3, 0.0, -2e-4]
+    ref = map_to_reference(pts, m)  # SPEC section 1: p_ref = M @ [x, y, z, 1]
+    expected = np.stack([-pts[:, 1] + 1e-3, pts[:, 0], pts[:, 2] - 2e-4], axis=1)
+    np.testing.assert_allclose(ref, expected, atol=1e-12)
 
 
 # --- super-resolution accumulation -------------------------------------------------------

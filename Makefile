@@ -18,6 +18,8 @@ demo: $(STAMP)
 # Two workers: the whole-session tests spend much of their time waiting on real-time
 # sessions, so two run side by side even on two cores (each has its own ports and names).
 test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -n 2
 
 # Not part of test: the zenoh-session tests ten times in a row in a fresh clone (.ci/stress).

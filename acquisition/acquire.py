@@ -495,4 +495,3 @@ def _summary(out: Path, watch: SessionWatch, session: str) -> None:
     if missing:
         text += "\nnot recorded: " + "; ".join(missing)
     print(text)
-

@@ -16,12 +16,24 @@ import time
 import traceback
 from pathlib import Path
 
-from acquisition.config import COMPRESSIONS, UNIT_NAMES, ConfigError, acquisition_mode, builtin_config_path, builtin_configs, derived_figures, expected_recording_bytes, load_config, load_network, resolve_config
+from acquisition.config import (
+    COMPRESSIONS,
+    UNIT_NAMES,
+    ConfigError,
+    acquisition_mode,
+    builtin_config_path,
+    builtin_configs,
+    derived_figures,
+    expected_recording_bytes,
+    load_config,
+    load_network,
+    resolve_config,
+)
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.network import NetworkError
-from recordings.mcap_io import RecordingError
 from drivers.interface import UnitError
 from recordings.frame import FrameError
+from recordings.mcap_io import RecordingError
 from recordings.storage import DiskSpaceError, check_fits, free_bytes
 
 BAD_INPUT, RUNTIME_FAILURE, INTERRUPTED = 2, 1, 130  # 130: 128 + SIGINT, as a shell reports Ctrl-C
@@ -51,12 +63,16 @@ def cmd_validate(args) -> int:
     print(f"  memory for the session    {_si(fig['session_bytes'], 'B')} of channel data")
     link, mode = cfg.link, acquisition_mode(cfg)
     per_unit = fig["session_bytes"] / len(cfg.units)
-    print(f"  link mode                 {mode} ({'requested' if link.mode == mode else 'auto'}): stream needs {_si(fig['rate_per_unit_bytes_s'], 'B/s')} per unit of the link's {_si(link.bandwidth_bytes_s, 'B/s')}; burst needs {_si(per_unit, 'B')} per unit of its {_si(link.memory_bytes, 'B')} memory")
+    print(
+        f"  link mode                 {mode} ({'requested' if link.mode == mode else 'auto'}): stream needs {_si(fig['rate_per_unit_bytes_s'], 'B/s')} per unit of the link's {_si(link.bandwidth_bytes_s, 'B/s')}; burst needs {_si(per_unit, 'B')} per unit of its {_si(link.memory_bytes, 'B')} memory"
+    )
     for u in cfg.units:
         where = f", serial {u.serial}" + (" (virtual device)" if u.virtual_device else "") if u.backend == "usb" else ""
         print(f"  unit {u.name}                    {u.role}, backend {u.backend}{where}, {len(u.elements)} channels")
     expected = expected_recording_bytes(cfg)
-    print(f"  expected recording        {_si(expected, 'B')} ({_si(fig['session_bytes'], 'B')} channel data, the rest framing, small topics{' and processing results' if cfg.processing.enabled else ''}; uncompressed)")
+    print(
+        f"  expected recording        {_si(expected, 'B')} ({_si(fig['session_bytes'], 'B')} channel data, the rest framing, small topics{' and processing results' if cfg.processing.enabled else ''}; uncompressed)"
+    )
     print(f"  free space                {_si(free_bytes(args.out), 'B')} at {args.out}")
     check_fits(args.out, expected)
     return 0
@@ -270,7 +286,9 @@ def _endpoints(p: argparse.ArgumentParser, run: bool = True) -> None:
 
 
 def _recorder_wait(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--recorder-wait", type=float, default=5.0, metavar="S", help="wait this long for a recorder before the first status, so that it is recorded (default 5 s; acquire, which starts one, gives 60)")
+    p.add_argument(
+        "--recorder-wait", type=float, default=5.0, metavar="S", help="wait this long for a recorder before the first status, so that it is recorded (default 5 s; acquire, which starts one, gives 60)"
+    )
 
 
 def _security(args, cfg=None):
@@ -343,7 +361,11 @@ def build_parser() -> argparse.ArgumentParser:
     _endpoints(s)
     s.set_defaults(run=cmd_record)
 
-    s = verb("acquire", "run an acquisition session: drivers, recorder, progress", "Run an acquisition session: the recorder, the processing node, the live view and both drivers as child processes, with progress and a summary. Ctrl-C stops it and closes the recording (exit 130).")
+    s = verb(
+        "acquire",
+        "run an acquisition session: drivers, recorder, progress",
+        "Run an acquisition session: the recorder, the processing node, the live view and both drivers as child processes, with progress and a summary. Ctrl-C stops it and closes the recording (exit 130).",
+    )
     s.add_argument("config", help=CONFIG_HELP)
     s.add_argument("--out", help="the MCAP recording (default out/<session>-<time>.mcap)")
     s.add_argument("--volumes", type=int, help="acquire only the first N volumes")

@@ -12,16 +12,16 @@ import json
 import math
 import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
-from collections.abc import Callable
 
 import numpy as np
 
-from drivers.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
 from drivers import safety
+from drivers.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
 from processing import acoustics, probe
 
 SCENES = ("points", "wire", "speckle", "paper")
@@ -442,10 +442,10 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         backend = t.get("backend", _choice("sim", "usb"), "sim")
         serial = t.get("serial", _string, None)
         if backend == "usb" and serial is None:
-            raise t.error("serial", "required for backend = \"usb\" (the unit is found by its serial number)")
+            raise t.error("serial", 'required for backend = "usb" (the unit is found by its serial number)')
         virtual = t.get("virtual_device", _boolean, False)
         if virtual and backend != "usb":
-            raise t.error("virtual_device", "applies to backend = \"usb\" only (it stands in for the hardware at the USB boundary)")
+            raise t.error("virtual_device", 'applies to backend = "usb" only (it stands in for the hardware at the USB boundary)')
         if "elements" in t.data:
             unit_elements = t.get("elements", _list_of(_integer))
         else:

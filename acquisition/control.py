@@ -35,8 +35,8 @@ from dataclasses import dataclass
 
 from acquisition.node import Node
 from drivers.interface import Block, UnitDriver, UnitError
-from drivers.sync import TriggerCount
 from drivers.settings import SequenceSettings, UnitSettings
+from drivers.sync import TriggerCount
 from recordings import topics
 
 MAX_COMMAND_BYTES = 1024

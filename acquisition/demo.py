@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.acquire import run_acquire
-from acquisition.offline import process_recording
-from acquisition.report import write_report
 from acquisition.config import SessionConfig, derived_figures
+from acquisition.offline import process_recording
 from acquisition.progress import Progress
+from acquisition.report import write_report
 from acquisition.simulation import render
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames

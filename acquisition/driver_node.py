@@ -18,7 +18,6 @@ import threading
 import time
 from pathlib import Path
 
-
 from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.control import DriverControl
@@ -70,7 +69,9 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
     return UsbUnit(unit.name, unit.serial, backend=bus), rendered
 
 
-def run_driver(cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None, run: str | None = None) -> int:
+def run_driver(
+    cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None, run: str | None = None
+) -> int:
     """Run one unit for the session; returns 0 when it is done. A unit lost, faulted or in
     error raises its UnitError after the node's ``error`` event (exit 1).
 

@@ -71,9 +71,9 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
                 log_time[volume] = m.log_time_ns
                 r = pipeline.volume(volume, halves)
                 for mode, data in (("bmode", r.bmode),) + ((("iq", r.iq),) if with_iq else ()):
-                    put(topics.volume(s, mode), "volume", lambda h, md=mode, d=data: messages.volume_frame(h, volume, md, pipeline.grid, cfg.sequence.n_tx, d), volume)
+                    put(topics.volume(s, mode), "volume", lambda h, v=volume, md=mode, d=data: messages.volume_frame(h, v, md, pipeline.grid, cfg.sequence.n_tx, d), volume)
                 if r.stage != "none":
-                    put(topics.motion(s), "motion", lambda h: messages.motion_frame(h, volume, r.matrix, r.stage, r.quality), volume)
+                    put(topics.motion(s), "motion", lambda h, v=volume, r=r: messages.motion_frame(h, v, r.matrix, r.stage, r.quality), volume)
                 counts["volumes"] += 1
                 bar.update(counts["volumes"])
                 if pipeline.ready():

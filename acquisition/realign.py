@@ -89,7 +89,11 @@ class Realigner:
         lost = list(range(first, held_after + 1))
         self.realigned.append(lost)
         after = f"re-armed at volume {held_after + 1}" if held_after + 1 < self.volumes else "left idle: the session ended there"
-        self.node.event("warning", "trigger_realigned", f"{slave} missed a trigger (misaligned from volume {first}): the master held after volume {held_after}, the slave was {after}, the master resumed; the gap cost {len(lost)} volume(s): {lost}")
+        self.node.event(
+            "warning",
+            "trigger_realigned",
+            f"{slave} missed a trigger (misaligned from volume {first}): the master held after volume {held_after}, the slave was {after}, the master resumed; the gap cost {len(lost)} volume(s): {lost}",
+        )
         return lost
 
     def _ask(self, target: str, command: str, volume: int | None = None) -> dict:

@@ -121,7 +121,17 @@ class Recorder:
     """Subscribes to ``ulaop/<s>/**`` and writes MCAP until :meth:`stop` or a failure
     (:attr:`node`'s ``failed``, with the reason in its ``failure``)."""
 
-    def __init__(self, z: zenoh.Session, session_name: str, out: Path, compression: str = "lz4", node_name: str = "recorder", run: str | None = None, flush_interval_s: float = FLUSH_INTERVAL_S, disk: DiskWatch | None = None):
+    def __init__(
+        self,
+        z: zenoh.Session,
+        session_name: str,
+        out: Path,
+        compression: str = "lz4",
+        node_name: str = "recorder",
+        run: str | None = None,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        disk: DiskWatch | None = None,
+    ):
         self._own: deque[bytes] = deque()  # this node's own events, recorded by the writer
         self.node = Node(z, session_name, node_name, run)
         self.node.on_own_event = self._own.append

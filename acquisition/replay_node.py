@@ -16,10 +16,10 @@ import threading
 import time
 from pathlib import Path
 
+from acquisition.config import UNIT_NAMES
 from acquisition.errors import RunFailure
 from acquisition.network import open_session
 from acquisition.node import Node, live_nodes
-from acquisition.config import UNIT_NAMES
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import acquired, frame_messages, paced, renamed

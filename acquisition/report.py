@@ -168,7 +168,11 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
         fig.savefig(out / "errors.png", dpi=120)
         plt.close(fig)
     est = motion_error_um(rec, grid)
-    lines = [f"# ulaop report: `{path.name}` (session `{cfg.name}`)", "", f"- {rec.processed} processed volumes, {len(rec.loc)} of them clutter-filtered and searched, {len(points)} localizations; motion correction: {cfg.processing.motion}"]
+    lines = [
+        f"# ulaop report: `{path.name}` (session `{cfg.name}`)",
+        "",
+        f"- {rec.processed} processed volumes, {len(rec.loc)} of them clutter-filtered and searched, {len(points)} localizations; motion correction: {cfg.processing.motion}",
+    ]
     if est is not None:
         lines.append(f"- motion estimate vs truth (displacement over the box): RMS {est[0]:.1f} um, max {est[1]:.1f} um")
     if rows:

@@ -30,7 +30,9 @@ class ViewServer:
 
     def __init__(self, host: str, port: int, name: str):
         self.context = foxglove.Context()
-        self.channels = {topic: foxglove.Channel(topic, schema=getattr(fm, schema.split(".", 1)[1]).get_schema(), message_encoding=MESSAGE_ENCODING, context=self.context) for topic, schema in VIZ_TOPICS.items()}
+        self.channels = {
+            topic: foxglove.Channel(topic, schema=getattr(fm, schema.split(".", 1)[1]).get_schema(), message_encoding=MESSAGE_ENCODING, context=self.context) for topic, schema in VIZ_TOPICS.items()
+        }
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
 
     @property
@@ -78,7 +80,17 @@ class LiveView:
             node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
 
 
-def run_view(session: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT, listen=(), connect=(), stop: threading.Event | None = None, security=None, run: str | None = None, recorder_wait_s: float = RECORDER_WAIT_S) -> int:
+def run_view(
+    session: str,
+    host: str = "127.0.0.1",
+    port: int = DEFAULT_PORT,
+    listen=(),
+    connect=(),
+    stop: threading.Event | None = None,
+    security=None,
+    run: str | None = None,
+    recorder_wait_s: float = RECORDER_WAIT_S,
+) -> int:
     stop = stop or threading.Event()
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)

@@ -129,26 +129,18 @@ class ShellParameters:
                 raise ValueError(f"{name}: must be non-negative, got {getattr(self, name)!r}")
         if self.coated:
             if self.shell_elasticity_n_per_m <= 0.0:
-                raise ValueError(
-                    "shell_elasticity_n_per_m: a coated shell needs chi > 0 "
-                    f"(got {self.shell_elasticity_n_per_m!r}); use ShellParameters.uncoated() for a free bubble"
-                )
+                raise ValueError(f"shell_elasticity_n_per_m: a coated shell needs chi > 0 (got {self.shell_elasticity_n_per_m!r}); use ShellParameters.uncoated() for a free bubble")
             # At rest the shell must lie on the Marmottant curve, 0 <= sigma(R0) <= sigma_water;
             # beyond sigma_water no buckling radius reproduces the rest tension.
             if self.rest_surface_tension_n_per_m > self.water_surface_tension_n_per_m:
-                raise ValueError(
-                    "rest_surface_tension_n_per_m: must not exceed water_surface_tension_n_per_m "
-                    f"({self.rest_surface_tension_n_per_m!r} > {self.water_surface_tension_n_per_m!r})"
-                )
+                raise ValueError(f"rest_surface_tension_n_per_m: must not exceed water_surface_tension_n_per_m ({self.rest_surface_tension_n_per_m!r} > {self.water_surface_tension_n_per_m!r})")
         else:
             if self.shell_elasticity_n_per_m != 0.0:
                 raise ValueError("shell_elasticity_n_per_m: must be 0 for an uncoated bubble")
             if self.shell_viscosity_kg_per_s != 0.0:
                 raise ValueError("shell_viscosity_kg_per_s: must be 0 for an uncoated bubble")
             if self.rest_surface_tension_n_per_m != self.water_surface_tension_n_per_m:
-                raise ValueError(
-                    "rest_surface_tension_n_per_m: must equal water_surface_tension_n_per_m for an uncoated bubble"
-                )
+                raise ValueError("rest_surface_tension_n_per_m: must equal water_surface_tension_n_per_m for an uncoated bubble")
 
     @classmethod
     def uncoated(cls, **liquid_and_gas) -> ShellParameters:
@@ -186,9 +178,7 @@ class ShellParameters:
         """R_r = R_b sqrt(1 + sigma_water/chi) [m]; 0 (always ruptured) for an uncoated bubble."""
         if not self.coated:
             return 0.0
-        return self.buckling_radius_m * math.sqrt(
-            1.0 + self.water_surface_tension_n_per_m / self.shell_elasticity_n_per_m
-        )
+        return self.buckling_radius_m * math.sqrt(1.0 + self.water_surface_tension_n_per_m / self.shell_elasticity_n_per_m)
 
     @property
     def rest_gas_pressure_pa(self) -> float:
@@ -249,11 +239,7 @@ def resonance_frequency(shell: ShellParameters = ShellParameters()) -> float:
     """
     r0 = shell.rest_radius_m
     kappa = shell.polytropic_exponent
-    stiffness_pa = (
-        3.0 * kappa * shell.ambient_pressure_pa
-        + (3.0 * kappa - 1.0) * 2.0 * shell.rest_surface_tension_n_per_m / r0
-        + 4.0 * shell.shell_elasticity_n_per_m / r0
-    )
+    stiffness_pa = 3.0 * kappa * shell.ambient_pressure_pa + (3.0 * kappa - 1.0) * 2.0 * shell.rest_surface_tension_n_per_m / r0 + 4.0 * shell.shell_elasticity_n_per_m / r0
     return math.sqrt(stiffness_pa / shell.liquid_density_kg_per_m3) / (2.0 * math.pi * r0)
 
 
@@ -417,12 +403,7 @@ def _wall_acceleration(radius, velocity, surface_tension, p_ac, shell: ShellPara
     kappa = shell.polytropic_exponent
     gas = shell.rest_gas_pressure_pa * (r0 / radius) ** (3.0 * kappa) * (1.0 - 3.0 * kappa * velocity / shell.sound_speed_m_s)
     wall_pressure = (
-        gas
-        - shell.ambient_pressure_pa
-        - 2.0 * surface_tension / radius
-        - 4.0 * shell.liquid_viscosity_pa_s * velocity / radius
-        - 4.0 * shell.shell_viscosity_kg_per_s * velocity / radius**2
-        - p_ac
+        gas - shell.ambient_pressure_pa - 2.0 * surface_tension / radius - 4.0 * shell.liquid_viscosity_pa_s * velocity / radius - 4.0 * shell.shell_viscosity_kg_per_s * velocity / radius**2 - p_ac
     )
     return wall_pressure / (shell.liquid_density_kg_per_m3 * radius) - 1.5 * velocity**2 / radius
 
@@ -471,8 +452,5 @@ def _checked_time_axis(t: np.ndarray, center_frequency_hz: float, cycles: float)
         raise ValueError("t: must be uniformly sampled and increasing")
     earliest = -EARLIEST_START_SIGMAS * pulse_sigma_s(center_frequency_hz, cycles)
     if t[0] > earliest:
-        raise ValueError(
-            f"t: must start by -{EARLIEST_START_SIGMAS:g} sigma_t = {earliest:.3e} s so the bubble is at rest "
-            f"when the pulse arrives, got t[0] = {t[0]:.3e} s"
-        )
+        raise ValueError(f"t: must start by -{EARLIEST_START_SIGMAS:g} sigma_t = {earliest:.3e} s so the bubble is at rest when the pulse arrives, got t[0] = {t[0]:.3e} s")
     return t

@@ -225,7 +225,23 @@ def add_waveform_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m
         raise ValueError("waveform.rate_hz must be a whole multiple of the receive rate")
     tx_delay, tx_coef = _transmit_terms(g, positions_m, amplitudes, tx_weights)
     f, el_pos, kw2 = _common_args(g)
-    _taps(env_out, g.t0_s, g.fs_hz, f, el_pos, np.ascontiguousarray(positions_m, np.float64), tx_delay, tx_coef, waveform.env, waveform.t0_s, oversampling, g.sound_speed_m_s, kw2, REFERENCE_RANGE_M, ELEMENT_BLOCK)
+    _taps(
+        env_out,
+        g.t0_s,
+        g.fs_hz,
+        f,
+        el_pos,
+        np.ascontiguousarray(positions_m, np.float64),
+        tx_delay,
+        tx_coef,
+        waveform.env,
+        waveform.t0_s,
+        oversampling,
+        g.sound_speed_m_s,
+        kw2,
+        REFERENCE_RANGE_M,
+        ELEMENT_BLOCK,
+    )
 
 
 def envelope_to_rf(env: np.ndarray, geometry: EchoGeometry) -> np.ndarray:

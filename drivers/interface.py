@@ -10,8 +10,8 @@ from __future__ import annotations
 import abc
 import enum
 from collections.abc import Mapping
-from types import MappingProxyType
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 

@@ -64,7 +64,9 @@ class SimulatedUnit(UnitDriver):
             self.hardware.disconnect()
 
 
-def simulated_hardware(units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: str, faults: FaultSettings = FaultSettings(), sync_path=None, memory_bytes: float = LinkSettings.memory_bytes) -> dict[str, SimulatedHardware]:
+def simulated_hardware(
+    units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: str, faults: FaultSettings = FaultSettings(), sync_path=None, memory_bytes: float = LinkSettings.memory_bytes
+) -> dict[str, SimulatedHardware]:
     """Simulated units joined by one trigger line (the sync cable), as the hardware that
     either backend drives.
 

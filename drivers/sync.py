@@ -119,7 +119,12 @@ def _mismatch(volume: int, trigger_ns: dict[str, tuple[int, ...]]) -> SyncProble
     if len(late) == 1 and all(a >= b for a, b in zip(trigger_ns[late[0]], earliest)):
         u = late[0]
         i = next(k for k, (a, b) in enumerate(zip(trigger_ns[u], earliest)) if a != b)
-        return SyncProblem("missed_trigger", volume, (u,), f"volume {volume}: unit {u} missed a trigger (its transmit {i} fired {(trigger_ns[u][i] - earliest[i]) / 1e3:.1f} us after the other unit's); the halves are not joined")
+        return SyncProblem(
+            "missed_trigger",
+            volume,
+            (u,),
+            f"volume {volume}: unit {u} missed a trigger (its transmit {i} fired {(trigger_ns[u][i] - earliest[i]) / 1e3:.1f} us after the other unit's); the halves are not joined",
+        )
     detail = ", ".join(f"{u} {trigger_ns[u][0]}" for u in units)
     return SyncProblem("trigger_mismatch", volume, units, f"volume {volume}: the units' blocks belong to different triggers (first trigger_ns {detail}); dropped")
 
@@ -169,10 +174,14 @@ class ClockMonitor:
         problems = []
         if abs(drift) > self.drift_tolerance_ppm and (unit, "clock_drift") not in self._reported:
             self._reported.add((unit, "clock_drift"))
-            problems.append(SyncProblem("clock_drift", -1, (unit,), f"unit {unit}: clock drifts {drift:+.1f} ppm against the master beyond its calibration (tolerance {self.drift_tolerance_ppm:g} ppm)"))
+            problems.append(
+                SyncProblem("clock_drift", -1, (unit,), f"unit {unit}: clock drifts {drift:+.1f} ppm against the master beyond its calibration (tolerance {self.drift_tolerance_ppm:g} ppm)")
+            )
         if abs(offset) > self.offset_tolerance_ns and (unit, "clock_offset") not in self._reported:
             self._reported.add((unit, "clock_offset"))
-            problems.append(SyncProblem("clock_offset", -1, (unit,), f"unit {unit}: clock is {offset / 1e3:+.2f} us off the master beyond its calibration (tolerance {self.offset_tolerance_ns / 1e3:g} us)"))
+            problems.append(
+                SyncProblem("clock_offset", -1, (unit,), f"unit {unit}: clock is {offset / 1e3:+.2f} us off the master beyond its calibration (tolerance {self.offset_tolerance_ns / 1e3:g} us)")
+            )
         return problems
 
 

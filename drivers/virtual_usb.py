@@ -182,17 +182,48 @@ class VirtualBus(usb.backend.IBackend):
         )  # fmt: skip
 
     def get_configuration_descriptor(self, dev, config):
-        return SimpleNamespace(bLength=9, bDescriptorType=usb.util.DESC_TYPE_CONFIG, wTotalLength=9 + 9 + 7, bNumInterfaces=1, bConfigurationValue=1, iConfiguration=0, bmAttributes=0xC0, bMaxPower=0, extra_descriptors=[])
+        return SimpleNamespace(
+            bLength=9,
+            bDescriptorType=usb.util.DESC_TYPE_CONFIG,
+            wTotalLength=9 + 9 + 7,
+            bNumInterfaces=1,
+            bConfigurationValue=1,
+            iConfiguration=0,
+            bmAttributes=0xC0,
+            bMaxPower=0,
+            extra_descriptors=[],
+        )
 
     def get_interface_descriptor(self, dev, intf, alt, config):
         if (intf, alt, config) != (0, 0, 0):
             raise IndexError(f"no interface {intf}, alternate setting {alt}")
-        return SimpleNamespace(bLength=9, bDescriptorType=usb.util.DESC_TYPE_INTERFACE, bInterfaceNumber=proto.INTERFACE, bAlternateSetting=0, bNumEndpoints=1, bInterfaceClass=0xFF, bInterfaceSubClass=0, bInterfaceProtocol=0, iInterface=0, extra_descriptors=[])
+        return SimpleNamespace(
+            bLength=9,
+            bDescriptorType=usb.util.DESC_TYPE_INTERFACE,
+            bInterfaceNumber=proto.INTERFACE,
+            bAlternateSetting=0,
+            bNumEndpoints=1,
+            bInterfaceClass=0xFF,
+            bInterfaceSubClass=0,
+            bInterfaceProtocol=0,
+            iInterface=0,
+            extra_descriptors=[],
+        )
 
     def get_endpoint_descriptor(self, dev, ep, intf, alt, config):
         if ep != 0:
             raise IndexError(f"no endpoint {ep}")
-        return SimpleNamespace(bLength=7, bDescriptorType=usb.util.DESC_TYPE_ENDPOINT, bEndpointAddress=proto.EP_DATA_IN, bmAttributes=usb.util.ENDPOINT_TYPE_BULK, wMaxPacketSize=proto.MAX_PACKET, bInterval=0, bRefresh=0, bSynchAddress=0, extra_descriptors=[])
+        return SimpleNamespace(
+            bLength=7,
+            bDescriptorType=usb.util.DESC_TYPE_ENDPOINT,
+            bEndpointAddress=proto.EP_DATA_IN,
+            bmAttributes=usb.util.ENDPOINT_TYPE_BULK,
+            wMaxPacketSize=proto.MAX_PACKET,
+            bInterval=0,
+            bRefresh=0,
+            bSynchAddress=0,
+            extra_descriptors=[],
+        )
 
     # ---------------------------------------------------------------- handles
     def open_device(self, dev: VirtualUnit):
@@ -247,4 +278,3 @@ class VirtualBus(usb.backend.IBackend):
         chunk = unit.bulk_in(len(buff) * buff.itemsize, (timeout or 3_600_000) / 1000.0)
         memoryview(buff).cast("B")[: len(chunk)] = chunk
         return len(chunk)
-

@@ -255,7 +255,7 @@ def register_ffd(
     factor = weight = None
     rot = matrix[:3, :3]
     quality = 0.0
-    for iteration in range(1, max_iterations + 1):
+    for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
         warped = apply_pose(matrix, points + basis @ coeffs.reshape(3, n_nodes).T)
         sampled, inside = _sample_trilinear(ref_stack, (warped - np.asarray(grid.origin_m)) / spacing)
         if inside.mean() < MIN_OVERLAP:

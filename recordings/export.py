@@ -351,9 +351,7 @@ class _ChannelDataWriter:
         # One chunk = one transmit of every channel (512 x 700 int16 = 0.7 MB at the
         # paper's depth): a volume is written as whole chunks, and a reader of one
         # transmit or one volume touches only its own chunks.
-        self._data = self._hf[CHANNEL_DATA].create_dataset(
-            "data", shape=shape, maxshape=(None, *shape[1:]), dtype="<i2", chunks=(1, 1, *shape[2:])
-        )
+        self._data = self._hf[CHANNEL_DATA].create_dataset("data", shape=shape, maxshape=(None, *shape[1:]), dtype="<i2", chunks=(1, 1, *shape[2:]))
         for key, value in self._data_attrs.items():
             self._data.attrs[key] = value
         self._volume_buf = np.empty(shape[1:], dtype=np.int16)
@@ -510,7 +508,10 @@ class _Rows:
             row_bytes = max(1, int(np.prod(rows.shape[1:], dtype=np.int64)) * self._dtype.itemsize)
             chunk_rows = max(1, min(65536, (1 << 20) // row_bytes))
             self.ds = self._group.create_dataset(
-                self._name, shape=(0, *rows.shape[1:]), maxshape=(None, *rows.shape[1:]), dtype=self._dtype,
+                self._name,
+                shape=(0, *rows.shape[1:]),
+                maxshape=(None, *rows.shape[1:]),
+                dtype=self._dtype,
                 chunks=(chunk_rows, *rows.shape[1:]),
             )
             if self._unit is not None:

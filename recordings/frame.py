@@ -196,9 +196,7 @@ def _parse_header(raw: bytes | memoryview, payload_len: int) -> dict:
     if dtype not in ALLOWED_DTYPES:
         raise FrameError(f"frame: dtype {dtype!r} is not one of {' '.join(ALLOWED_DTYPES)}", "dtype")
     if not (isinstance(shape, list) and len(shape) <= _MAX_NDIM and all(_is_count(n) for n in shape)):
-        raise FrameError(
-            f"frame: shape must be a list of at most {_MAX_NDIM} non-negative integers, got {shape!r}", "shape"
-        )
+        raise FrameError(f"frame: shape must be a list of at most {_MAX_NDIM} non-negative integers, got {shape!r}", "shape")
     # Python ints: a hostile shape cannot overflow this product.
     expected = math.prod(shape) * np.dtype(dtype).itemsize
     if expected != payload_len:
@@ -225,8 +223,7 @@ def _parse_prefix(buf) -> tuple[memoryview, dict, int, int, int]:
     if len(view) != data_offset + p_len:
         what = "too short" if len(view) < data_offset + p_len else "has trailing bytes"
         raise FrameError(
-            f"frame: buffer is {len(view)} bytes, {what}: header length {h_len} and payload length "
-            f"{p_len} need {data_offset + p_len}",
+            f"frame: buffer is {len(view)} bytes, {what}: header length {h_len} and payload length {p_len} need {data_offset + p_len}",
             "length",
         )
     if any(view[FIXED_SIZE + h_len : data_offset]):
@@ -330,9 +327,7 @@ def encode(header: dict, payload: np.ndarray | None = None, payload_crc: int | N
             raise TypeError(f"frame: payload must be a numpy array or None, got {type(payload).__name__}")
         dtype = payload.dtype.str
         if dtype not in ALLOWED_DTYPES:
-            raise FrameError(
-                f"frame: payload dtype {dtype!r} is not one of {' '.join(ALLOWED_DTYPES)} (convert it first)", "dtype"
-            )
+            raise FrameError(f"frame: payload dtype {dtype!r} is not one of {' '.join(ALLOWED_DTYPES)} (convert it first)", "dtype")
         shape = list(payload.shape)
         if header.setdefault("dtype", dtype) != dtype:
             raise FrameError(f"frame: header dtype {header['dtype']!r} but payload is {dtype!r}", "dtype")

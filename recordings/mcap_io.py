@@ -161,16 +161,13 @@ class FrameWriter:
             state = self._channels[topic] = _ChannelState(channel_id, schema_id, message_encoding)
         elif (state.schema_id, state.message_encoding) != (schema_id, message_encoding):
             raise ValueError(
-                f"{self.path}: topic {topic!r} already has encoding {state.message_encoding!r} "
-                f"with schema id {state.schema_id}, cannot write {message_encoding!r} with schema id {schema_id}"
+                f"{self.path}: topic {topic!r} already has encoding {state.message_encoding!r} with schema id {state.schema_id}, cannot write {message_encoding!r} with schema id {schema_id}"
             )
         return state
 
     def _add(self, state: _ChannelState, data, log_time_ns: int, publish_time_ns: int, crc: int | None = None) -> None:
         # MCAP's sequence is a u32 per channel; the frame's own seq stays in its header.
-        self._writer.add_message(
-            state.id, log_time=log_time_ns, data=data, publish_time=publish_time_ns, sequence=state.next_sequence, crc=crc
-        )
+        self._writer.add_message(state.id, log_time=log_time_ns, data=data, publish_time=publish_time_ns, sequence=state.next_sequence, crc=crc)
         state.next_sequence = (state.next_sequence + 1) & 0xFFFFFFFF
         self.messages_written += 1
 
@@ -235,9 +232,7 @@ class FrameWriter:
             raise ValueError(f"{self.path}: session config is not JSON ({exc})") from None
         if not isinstance(config, dict):
             raise ValueError(f"{self.path}: session config is a JSON {type(config).__name__}, not an object")
-        self._writer.add_metadata(
-            topic_names.SESSION_METADATA, {"config": config_json, "software_version": self.software_version}
-        )
+        self._writer.add_metadata(topic_names.SESSION_METADATA, {"config": config_json, "software_version": self.software_version})
         self._session_written = True
 
     def flush(self, sync: bool = False, background: bool = False) -> None:
@@ -508,9 +503,7 @@ def _frames(path, topics: set[str] | None) -> Iterator[RecordedFrame]:
             # sort the whole file in memory, so read it in file order instead.
             messages = _scanned_messages(path, f, topics)
         for channel, message in messages:
-            yield RecordedFrame(
-                channel.topic, message.log_time, message.publish_time, message.data, channel.message_encoding
-            )
+            yield RecordedFrame(channel.topic, message.log_time, message.publish_time, message.data, channel.message_encoding)
 
 
 def iter_frames(path, topics: Iterable[str] | None = None) -> Iterator[RecordedFrame]:
@@ -888,18 +881,11 @@ def format_info(info: RecordingInfo) -> str:
     for t in info.topics.values():
         rate = "-" if t.rate_bytes_per_s is None else f"{t.rate_bytes_per_s / 1e6:.2f}"
         bad = t.bad_frames if info.checked else "-"
-        lines.append(
-            f"{t.topic:<{width}}  {t.kind or '-':<7} {t.messages:>8} {t.lost:>6} {bad:>5} "
-            f"{t.bytes / 1e6:>10.2f} {rate:>8}"
-        )
+        lines.append(f"{t.topic:<{width}}  {t.kind or '-':<7} {t.messages:>8} {t.lost:>6} {bad:>5} {t.bytes / 1e6:>10.2f} {rate:>8}")
     if info.lost or info.duplicated or info.bad_frames:
         losses = [f"{t.topic}: {t.lost} lost" for t in info.topics.values() if t.lost]
         losses += [f"{t.topic}: {t.duplicated} duplicated" for t in info.topics.values() if t.duplicated]
-        losses += [
-            f"{t.topic}: {t.bad_frames} bad ({', '.join(f'{r} {n}' for r, n in sorted(t.bad_reasons.items()))})"
-            for t in info.topics.values()
-            if t.bad_frames
-        ]
+        losses += [f"{t.topic}: {t.bad_frames} bad ({', '.join(f'{r} {n}' for r, n in sorted(t.bad_reasons.items()))})" for t in info.topics.values() if t.bad_frames]
         lines.append(f"losses: {info.lost} frames lost, {info.duplicated} duplicated, {info.bad_frames} bad; " + "; ".join(losses))
     else:
         lines.append("losses: none")
@@ -965,9 +951,7 @@ def _copy_records(src, f: IO[bytes], writer: McapWriter) -> int:
         elif isinstance(record, Channel) and record.id not in channel_ids:
             if record.schema_id not in schema_ids:
                 raise RecordingError(f"{src}: channel {record.topic!r} has schema {record.schema_id}, never declared")
-            channel_ids[record.id] = writer.register_channel(
-                record.topic, record.message_encoding, schema_ids[record.schema_id], dict(record.metadata)
-            )
+            channel_ids[record.id] = writer.register_channel(record.topic, record.message_encoding, schema_ids[record.schema_id], dict(record.metadata))
         elif isinstance(record, Message):
             if record.channel_id not in channel_ids:
                 raise RecordingError(f"{src}: message on channel {record.channel_id}, never declared")

@@ -257,9 +257,7 @@ def _rows(frame: Frame, columns: int) -> np.ndarray:
     if payload is None:  # no points in this volume
         return np.zeros((0, columns), np.float32)
     if payload.dtype.str != "<f4" or payload.ndim != 2 or payload.shape[1] != columns:
-        raise ValueError(
-            f"viz: a {frame.kind} frame must carry <f4 [N, {columns}], got {payload.dtype.str} {list(payload.shape)}"
-        )
+        raise ValueError(f"viz: a {frame.kind} frame must carry <f4 [N, {columns}], got {payload.dtype.str} {list(payload.shape)}")
     return payload
 
 
@@ -312,10 +310,7 @@ def _frame_transform(topic: str, child: str, matrix, stamp_ns: int) -> VizMessag
 def _point_cloud(topic: str, points: np.ndarray, names: tuple[str, ...], stamp_ns: int) -> VizMessage:
     # Every column a little-endian float32, packed with no gaps: stride = 4 bytes per field.
     packed = np.ascontiguousarray(points, dtype="<f4")
-    fields = [
-        fm.PackedElementField(name=name, offset=4 * i, type=fm.PackedElementFieldNumericType.Float32)
-        for i, name in enumerate(names)
-    ]
+    fields = [fm.PackedElementField(name=name, offset=4 * i, type=fm.PackedElementFieldNumericType.Float32) for i, name in enumerate(names)]
     message = fm.PointCloud(
         timestamp=_timestamp(stamp_ns),
         frame_id=REFERENCE_FRAME,

@@ -489,7 +489,20 @@ def _add(d, *path):
         lambda d: d["sequence"].update(angles_rad=[[0.5, 0.0]]),
         lambda d: d["units"][1].update(elements=d["units"][0]["elements"]),
     ],
-    ids=["missing-volumes", "missing-pitch", "missing-role", "extra-top", "extra-sequence", "extra-unit", "511-elements", "two-masters", "prf-too-high", "window-tampered", "steered-too-far", "units-overlap"],
+    ids=[
+        "missing-volumes",
+        "missing-pitch",
+        "missing-role",
+        "extra-top",
+        "extra-sequence",
+        "extra-unit",
+        "511-elements",
+        "two-masters",
+        "prf-too-high",
+        "window-tampered",
+        "steered-too-far",
+        "units-overlap",
+    ],
 )
 def test_from_dict_of_a_damaged_dict_raises_config_error(paper, damage):
     d = paper.to_dict()
@@ -549,7 +562,7 @@ def test_validate_names_the_mode_with_both_budgets(validate):
     rate = bytes_per_unit_volume(paper) * 3000.0 / 9  # computed here: n_tx x 256 x samples x 2 B x volume rate
     result = validate(paper)
     assert_accepted(result)
-    line = next(l for l in result.out.splitlines() if "link mode" in l)
+    line = next(s for s in result.out.splitlines() if "link mode" in s)
     assert rate > 4.0e8 and "burst (auto)" in line  # 1.18 GB/s per unit cannot stream over USB 3.0
     assert f"{rate / 1e9:.3g} GB/s" in line and "80 GB" in line
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -188,7 +189,20 @@ def test_the_processing_node_and_the_view_skip_a_poison_frame_of_each_kind(proce
 
 def test_the_processing_node_refuses_an_rf_frame_whose_shape_does_not_fit_the_session(processing):
     seq = QUICK.sequence
-    h = {"kind": "rf", "session": S, "seq": 0, "stamp_ns": 1, "unit": "A", "volume": 0, "event0": 0, "tx_index": list(range(seq.n_tx)), "trigger_ns": [1] * seq.n_tx, "unit_clock_ns": [1] * seq.n_tx, "fs_hz": seq.fs_hz, "t0_s": seq.t0_s}
+    h = {
+        "kind": "rf",
+        "session": S,
+        "seq": 0,
+        "stamp_ns": 1,
+        "unit": "A",
+        "volume": 0,
+        "event0": 0,
+        "tx_index": list(range(seq.n_tx)),
+        "trigger_ns": [1] * seq.n_tx,
+        "unit_clock_ns": [1] * seq.n_tx,
+        "fs_hz": seq.fs_hz,
+        "t0_s": seq.t0_s,
+    }
     before = processing.counts["bad_frame"], processing.counts["blocks"]
     processing._take_rf(topics.rf(S, "A"), frame.encode(h, np.zeros((seq.n_tx, 256, seq.n_samples + 1), np.int16)))
     assert (processing.counts["bad_frame"], processing.counts["blocks"]) == (before[0] + 1, before[1])
@@ -261,7 +275,13 @@ def test_a_config_frame_of_any_json_is_a_config_error_or_a_session(config):
 
 
 @FUZZ
-@given(data=st.dictionaries(st.sampled_from(["session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "faults", "link", "zz"]), st.dictionaries(st.text(max_size=12), JSON_VALUES, max_size=4), max_size=5))
+@given(
+    data=st.dictionaries(
+        st.sampled_from(["session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "faults", "link", "zz"]),
+        st.dictionaries(st.text(max_size=12), JSON_VALUES, max_size=4),
+        max_size=5,
+    )
+)
 def test_a_config_dict_in_a_real_config_frame_shape_raises_only_config_error(data):
     base = QUICK.to_dict()
     try:
@@ -271,7 +291,11 @@ def test_a_config_dict_in_a_real_config_frame_shape_raises_only_config_error(dat
 
 
 @FUZZ
-@given(table=st.sampled_from(["session", "probe", "sequence", "receive", "sim", "processing", "recording", "link", "network"]), key=st.text(min_size=1, max_size=12, alphabet="abcdefghijklmnopqrstuvwxyz_"), value=JSON_SCALARS.filter(lambda v: v is not None))
+@given(
+    table=st.sampled_from(["session", "probe", "sequence", "receive", "sim", "processing", "recording", "link", "network"]),
+    key=st.text(min_size=1, max_size=12, alphabet="abcdefghijklmnopqrstuvwxyz_"),
+    value=JSON_SCALARS.filter(lambda v: v is not None),
+)
 def test_the_toml_loader_turns_any_key_and_value_into_a_config_error_or_a_session(table, key, value):
     line = f"{key} = {str(value).lower() if isinstance(value, bool) else json.dumps(value)}\n"
     text = builtin_config_path("quick").read_text()

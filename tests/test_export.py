@@ -236,9 +236,7 @@ def test_trigger_times_are_kept_per_unit_in_wave_order(session):
 def test_channel_data_dataset_carries_the_attributes_pyuff_writes(session, tmp_path):
     _, _, path, _, _ = session
     reference = tmp_path / "reference.uff"
-    uff.ChannelData(data=np.zeros((4, 2, 1, 1), np.int16)).write(
-        str(reference), "channel_data", ignore_missing_compulsory_fields=True
-    )
+    uff.ChannelData(data=np.zeros((4, 2, 1, 1), np.int16)).write(str(reference), "channel_data", ignore_missing_compulsory_fields=True)
     with h5py.File(path, "r") as ours, h5py.File(reference, "r") as theirs:
         a, b = dict(ours["channel_data/data"].attrs), dict(theirs["channel_data/data"].attrs)
         assert a.keys() == b.keys()

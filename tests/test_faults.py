@@ -58,7 +58,14 @@ def acquire(tmp_path: Path, env: dict, faults: str, **session) -> tuple[int, str
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    p = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(usb_session(tmp_path, faults, **session)), "--out", str(out), "--listen", endpoint], cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    p = subprocess.run(
+        [sys.executable, "-m", "acquisition.cli", "acquire", str(usb_session(tmp_path, faults, **session)), "--out", str(out), "--listen", endpoint],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     return p.returncode, p.stderr, out
 
 

@@ -77,7 +77,7 @@ def header_for(kind: str, seq: int = 3, **extra) -> dict:
 def payload_for(kind: str, rng: np.random.Generator) -> np.ndarray | None:
     """The payload SPEC section 4 gives each kind, at test size."""
     if kind == "rf":
-        return rng.integers(-2**15, 2**15, (N_TX, 16, 48)).astype("<i2")
+        return rng.integers(-(2**15), 2**15, (N_TX, 16, 48)).astype("<i2")
     if kind == "volume":
         return (rng.standard_normal((6, 5, 4)) + 1j * rng.standard_normal((6, 5, 4))).astype("<c8")
     if kind == "loc":
@@ -143,9 +143,7 @@ RF_FRAME = hand_frame(with_array(RF_HEADER, RF_ARRAY), RF_ARRAY.tobytes())
 def test_constants_are_those_of_the_spec():
     assert (MAGIC, VERSION, ALIGNMENT) == (b"ULAF", 1, 64)
     assert set(ALLOWED_DTYPES) == {"<i2", "<i4", "<f4", "<f8", "<c8"}
-    assert REQUIRED_KEYS["rf"] == (
-        "unit", "volume", "event0", "tx_index", "trigger_ns", "unit_clock_ns", "fs_hz", "t0_s"
-    )
+    assert REQUIRED_KEYS["rf"] == ("unit", "volume", "event0", "tx_index", "trigger_ns", "unit_clock_ns", "fs_hz", "t0_s")
 
 
 # --- round trips ----------------------------------------------------------------------
@@ -533,13 +531,7 @@ def test_any_appended_bytes_are_rejected(tail):
     assert info.value.reason == "length"
 
 
-JSON_SCALARS = (
-    st.none()
-    | st.booleans()
-    | st.integers()
-    | st.floats(allow_nan=False, allow_infinity=False)
-    | st.text(max_size=10)
-)
+JSON_SCALARS = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=10)
 JSON_VALUES = st.recursive(
     JSON_SCALARS,
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),

@@ -11,13 +11,13 @@ from drivers.settings import SimSettings
 from drivers.simulator import SessionPhysics
 from processing import acoustics
 from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
-from processing.motion import map_to_reference
 from processing.localization import (
     DEFAULT_THRESHOLD,
     localize_bubbles,
     noise_rms,
     onset_offset_m,
 )
+from processing.motion import map_to_reference
 from processing.superres import accumulate, fine_grid, max_intensity_projections
 
 C, F0, CYCLES = 1540.0, 3.7e6, 3

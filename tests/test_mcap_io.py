@@ -205,9 +205,7 @@ def test_mcap_sequence_counts_messages_per_channel(tmp_path):
     assert all(s == list(range(len(s))) for s in sequences.values())
 
 
-@pytest.mark.parametrize(
-    ("compression", "mcap_name"), [(None, "lz4"), ("lz4", "lz4"), ("zstd", "zstd"), ("none", "")]
-)
+@pytest.mark.parametrize(("compression", "mcap_name"), [(None, "lz4"), ("lz4", "lz4"), ("zstd", "zstd"), ("none", "")])
 def test_chunk_compression_is_lz4_by_default_and_each_is_selectable(tmp_path, compression, mcap_name):
     path = tmp_path / "s.mcap"
     written = write_session(path, compression=compression)
@@ -350,7 +348,7 @@ def test_a_killed_writer_leaves_a_cut_file_that_yields_a_prefix_of_what_was_writ
     assert is_cut(killed_recording)
     # The library alone cannot read it; what it raises depends on the bytes it takes for a
     # footer (EndOfFile, RecordLengthLimitExceeded, McapError, ...), hence Exception.
-    with open(killed_recording, "rb") as f, pytest.raises(Exception):
+    with open(killed_recording, "rb") as f, pytest.raises(Exception):  # noqa: B017
         list(make_reader(f).iter_messages())
     read = list(iter_frames(killed_recording))
     assert len(read) >= 6  # over 5 chunk sizes on disk: at least 4 complete chunks of 2 frames
@@ -379,10 +377,7 @@ def test_repair_makes_a_complete_indexed_copy_of_a_killed_recording(killed_recor
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary.statistics.message_count == count
-        copied = [
-            RecordedFrame(c.topic, m.log_time, m.publish_time, m.data, c.message_encoding)
-            for _, c, m in reader.iter_messages()
-        ]
+        copied = [RecordedFrame(c.topic, m.log_time, m.publish_time, m.data, c.message_encoding) for _, c, m in reader.iter_messages()]
         (session,) = list(reader.iter_metadata())
     assert copied == read
     assert session.name == "ulaop.session" and json.loads(session.metadata["config"]) == CONFIG

@@ -19,7 +19,6 @@ from mcap.writer import MCAP0_MAGIC
 
 from recordings.mcap_writer import LARGE_MESSAGE, McapWriter
 
-
 FOOTER_RECORD = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, CRC
 
 

@@ -74,9 +74,7 @@ def test_only_peers_with_the_labs_credentials_see_the_session(tmp_path, env, ses
     port = free_port()
     cfg_path = slow_config(tmp_path, session, prf_hz=20.0, volumes=12)  # 3 s of acquisition to observe
     cfg_path.write_text(
-        cfg_path.read_text()
-        + f'\n[network]\nlisten = ["tls/127.0.0.1:{port}"]\nuser = "lab"\npassword_file = "{tmp_path / "lab.password"}"\n'
-        + "".join(f'{k} = "{v}"\n' for k, v in pki.items())
+        cfg_path.read_text() + f'\n[network]\nlisten = ["tls/127.0.0.1:{port}"]\nuser = "lab"\npassword_file = "{tmp_path / "lab.password"}"\n' + "".join(f'{k} = "{v}"\n' for k, v in pki.items())
     )
     lab = load_config(cfg_path).network
     assert lab.tls and lab.user == "lab"

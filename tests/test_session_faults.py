@@ -93,7 +93,11 @@ def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, en
                 h = {**tester.header("config", topics.config(session)), "config": ["not", "a", "config"]}
                 tester.put(topics.config(session), frame.encode(h))
             tester.event("info", "ping", f"good {k}")
-        wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.event(session)}") >= 20 and watch.counter("recorder", f"held_seq:{topics.config(session)}") == 0, 30, "the recorder to hold every frame")
+        wait_until(
+            lambda: watch.counter("recorder", f"held_seq:{topics.event(session)}") >= 20 and watch.counter("recorder", f"held_seq:{topics.config(session)}") == 0,
+            30,
+            "the recorder to hold every frame",
+        )
         tester.close()
     assert rec.stop() == 0, rec.stderr
     events = events_of(out, session)

@@ -162,7 +162,7 @@ def test_spec_lists_every_verb(spec):
 
 def test_spec_lists_every_option(spec):
     text = _body(spec, "8")
-    missing = [f"--debug"] if not re.search(r"--debug\b", text) else []
+    missing = ["--debug"] if not re.search(r"--debug\b", text) else []
     for verb, parser in _verbs().items():
         missing += [f"{verb} {o}" for o in _long_options(parser) if not re.search(rf"{re.escape(o)}(?![\w-])", text)]
     assert not missing, f"docs/spec.md section 8 does not mention the option(s) {missing}"

@@ -101,7 +101,7 @@ def test_replay_keeps_the_recorded_timing(tmp_path, env):
     def sleep(d):
         clock.t += d
 
-    for m in paced(msgs, rate=2.0, clock=lambda: clock.t, sleep=sleep):
+    for _ in paced(msgs, rate=2.0, clock=lambda: clock.t, sleep=sleep):
         seen.append(clock.t)
     assert seen == pytest.approx([0.0, 0.25, 0.75])
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import zlib
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -20,8 +20,8 @@ import pytest
 from acquisition.config import builtin_config_path, parse_config
 from drivers import motion
 from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitState, UnitStateError
-from drivers.settings import FaultSettings, LinkSettings
 from drivers.safety import MAX_TEMPERATURE_C
+from drivers.settings import FaultSettings, LinkSettings
 from drivers.sim_backend import simulated_hardware, simulated_units
 from drivers.usb_backend import UsbUnit
 from drivers.virtual_usb import VirtualBus
@@ -508,7 +508,7 @@ def test_burst_mode_delivers_once_the_whole_session_is_in_memory(make_units, cfg
     assert status.volumes_acquired == cfg.volumes  # the last trigger had fired
     blocks = read_session(units)
     blocks[master].insert(0, first)
-    for name, got in blocks.items():
+    for got in blocks.values():
         assert [b.volume for b in got] == list(range(cfg.volumes))
         last_trigger = max(b.trigger_ns[-1] for b in got)
         assert time.time_ns() >= last_trigger

@@ -63,7 +63,18 @@ def test_libusb_from_the_wheel_loads_and_finds_no_unit_on_this_machine():
 
 def block_of(volume: int = 7, n_tx: int = 3, n_samples: int = 16) -> Block:
     data = np.arange(n_tx * 256 * n_samples, dtype=np.int16).reshape(n_tx, 256, n_samples)
-    return Block("B", volume, volume * n_tx, tuple(range(n_tx)), tuple(10**18 + 333_333 * (volume * n_tx + i) for i in range(n_tx)), tuple(10**18 + 1500 + 333_333 * (volume * n_tx + i) for i in range(n_tx)), 15.625e6, 3.456e-6, data, zlib.crc32(data.tobytes()))
+    return Block(
+        "B",
+        volume,
+        volume * n_tx,
+        tuple(range(n_tx)),
+        tuple(10**18 + 333_333 * (volume * n_tx + i) for i in range(n_tx)),
+        tuple(10**18 + 1500 + 333_333 * (volume * n_tx + i) for i in range(n_tx)),
+        15.625e6,
+        3.456e-6,
+        data,
+        zlib.crc32(data.tobytes()),
+    )
 
 
 def test_a_block_record_round_trips_field_by_field():

@@ -63,6 +63,7 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
             replay = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
             assert replay.wait(timeout=120) == 0, replay.stderr
             got: dict[str, list[bytes]] = {}
+
             def complete() -> bool:  # the view's own events come too: counted per topic, not in all
                 return all(len(got.get(t, [])) >= len(recorded[t]) for t in (MIP_XY, POSE)) and set(recorded.get(LOG, [])) <= set(got.get(LOG, []))
 

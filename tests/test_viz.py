@@ -117,7 +117,7 @@ _DEFAULTS = {8: False, 9: "", 12: b""}  # bool, string, bytes; numbers default t
 def _decode_message(messages: dict, type_name: str, buf: bytes) -> dict:
     spec = messages[type_name]
     out = {}
-    for name, ftype, label, sub in spec.values():
+    for name, ftype, label, _sub in spec.values():
         out[name] = [] if label == 3 else None if ftype == 11 else _DEFAULTS.get(ftype, 0)
     for number, _, raw in _wire_fields(buf):
         name, ftype, label, sub = spec[number]

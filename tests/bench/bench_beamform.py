@@ -115,11 +115,22 @@ def main(argv=None) -> dict:
     ratio = results["plain numba DAS"] / results["ours"]
     print(f"IQ demodulation of the block: {demod_s * 1e3:.0f} ms; targets in the same voxels: {same}")
     print(f"ours_vs_plain_numba: {ratio:.2f}")
-    out = {"ours_s": results["ours"], "ours_from_rf_s": results["ours from RF"], "plain_s": results["plain numba DAS"], "ratio": ratio, "same_peaks": same and peaks["ours from RF"] == peaks["ours"], "peers": {}}
-    for name, run in () if args.no_peers else (
-        ("vbeam", lambda: _vbeam(cfg, phys, grid, args.runs)),
-        ("ultraspy", lambda: _ultraspy(cfg, iq, fs_iq, grid, args.runs)),
-        ("PyMUST", lambda: _pymust(cfg, iq, fs_iq, grid)),
+    out = {
+        "ours_s": results["ours"],
+        "ours_from_rf_s": results["ours from RF"],
+        "plain_s": results["plain numba DAS"],
+        "ratio": ratio,
+        "same_peaks": same and peaks["ours from RF"] == peaks["ours"],
+        "peers": {},
+    }
+    for name, run in (
+        ()
+        if args.no_peers
+        else (
+            ("vbeam", lambda: _vbeam(cfg, phys, grid, args.runs)),
+            ("ultraspy", lambda: _ultraspy(cfg, iq, fs_iq, grid, args.runs)),
+            ("PyMUST", lambda: _pymust(cfg, iq, fs_iq, grid)),
+        )
     ):
         try:
             peer_s, peer_peaks, how = run()
@@ -212,7 +223,9 @@ def _pymust(cfg, iq: np.ndarray, fs_iq: float, grid: VolumeGrid):
     x, y, z = (a.ravel() for a in np.meshgrid(xs, ys, zs[k0 : k0 + PYMUST_ROWS], indexing="ij"))
     # txdelay3 rebuilds a linear array from Nelements, pitch and radius (unused for a
     # plane wave); dasmtx3 requires width and height (only for its automatic f-number)
-    param = Param(fs=fs_iq, fc=f0, c=c, elements=el[:, :2].T.copy(), Nelements=len(el), pitch=cfg.probe.pitch_m, radius=np.inf, width=cfg.probe.element_width_m, height=cfg.probe.element_width_m, fnumber=0)
+    param = Param(
+        fs=fs_iq, fc=f0, c=c, elements=el[:, :2].T.copy(), Nelements=len(el), pitch=cfg.probe.pitch_m, radius=np.inf, width=cfg.probe.element_width_m, height=cfg.probe.element_width_m, fnumber=0
+    )
     # PyMUST's plane wave fires at (x sin TILTy - y sin TILTx) / c: TILTy = ax, TILTx = -ay
     delays = np.concatenate([pymust.txdelay3Plane(param, -ay, ax) for ax, ay in seq.angles_rad])
     shift = _time_zero_shift(delays, firing_delays(seq.directions(), el, c))

@@ -32,7 +32,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -55,10 +54,28 @@ def unit_frames(unit: str, n: int) -> list[tuple[str, bytes]]:
     rng = np.random.default_rng(ord(unit))
     payloads = [rng.normal(0, 300, BLOCK_SHAPE).astype(np.int16) for _ in range(DISTINCT)]
     node = f"driver-{unit}"
-    out = [(topics.event(SESSION), frame.encode({"kind": "event", "session": SESSION, "seq": 0, "stamp_ns": time.time_ns(), "node": node, "level": "info", "code": "started", "message": f"unit {unit} streams"}))]
+    out = [
+        (
+            topics.event(SESSION),
+            frame.encode({"kind": "event", "session": SESSION, "seq": 0, "stamp_ns": time.time_ns(), "node": node, "level": "info", "code": "started", "message": f"unit {unit} streams"}),
+        )
+    ]
     status_seq = 0
     for k in range(n):
-        h = {"kind": "rf", "session": SESSION, "seq": k, "stamp_ns": time.time_ns(), "unit": unit, "volume": k, "event0": 9 * k, "tx_index": list(range(9)), "trigger_ns": [k * 3_000_000 + t * 333_333 for t in range(9)], "unit_clock_ns": [0] * 9, "fs_hz": 15.625e6, "t0_s": 3.456e-6}
+        h = {
+            "kind": "rf",
+            "session": SESSION,
+            "seq": k,
+            "stamp_ns": time.time_ns(),
+            "unit": unit,
+            "volume": k,
+            "event0": 9 * k,
+            "tx_index": list(range(9)),
+            "trigger_ns": [k * 3_000_000 + t * 333_333 for t in range(9)],
+            "unit_clock_ns": [0] * 9,
+            "fs_hz": 15.625e6,
+            "t0_s": 3.456e-6,
+        }
         out.append((topics.rf(SESSION, unit), frame.encode(h, payloads[k % DISTINCT])))
         if k % STATUS_EVERY == STATUS_EVERY - 1 or k == n - 1:
             s = {"kind": "status", "session": SESSION, "seq": status_seq, "stamp_ns": time.time_ns(), "node": node, "state": "streaming", "counters": {"blocks": k + 1}, "rates": {"blocks_s": 333.0}}
@@ -200,7 +217,14 @@ def recorder(n: int, total_bytes: int, directory: Path, tree: Path = REPO) -> di
     endpoint, out = free_endpoint(), directory / "recorder.mcap"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     # cwd: `python -m` puts the working directory ahead of PYTHONPATH on sys.path
-    rec = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "record", "--session", SESSION, "--out", str(out), "--listen", endpoint], cwd=tree, env=dict(env, PYTHONPATH=str(tree)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    rec = subprocess.Popen(
+        [sys.executable, "-m", "acquisition.cli", "record", "--session", SESSION, "--out", str(out), "--listen", endpoint],
+        cwd=tree,
+        env=dict(env, PYTHONPATH=str(tree)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     closed: list[int] = []
 
     def on_status(sample) -> None:
@@ -208,7 +232,10 @@ def recorder(n: int, total_bytes: int, directory: Path, tree: Path = REPO) -> di
         if h["state"] == "closed":
             closed.append(h["stamp_ns"])
 
-    pubs = [subprocess.Popen([sys.executable, __file__, "--role", "pub", "--unit", u, "--endpoint", endpoint, "--frames", str(n)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for u in "AB"]
+    pubs = [
+        subprocess.Popen([sys.executable, __file__, "--role", "pub", "--unit", u, "--endpoint", endpoint, "--frames", str(n)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        for u in "AB"
+    ]
     try:
         with open_session(connect=[endpoint]) as z:
             sub = z.declare_subscriber(topics.status(SESSION, "recorder"), on_status)

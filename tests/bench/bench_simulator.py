@@ -81,7 +81,9 @@ def main(argv=None) -> dict:
         "paths_max_rel_diff": agree,
     }
     print(f"full render: median {med:.3f} s/volume over {args.volumes} ({1 / med:.2f} volumes/s); 333 volumes -> {333 * med / 60:.1f} min")
-    print(f"tissue echoes: spread+convolve {result['tissue_splat_s']:.3f} s, per-sample table baseline {result['tissue_taps_s']:.3f} s -> ratio {result['speedup_vs_taps']:.1f}x (max difference {agree:.1e} of peak)")
+    print(
+        f"tissue echoes: spread+convolve {result['tissue_splat_s']:.3f} s, per-sample table baseline {result['tissue_taps_s']:.3f} s -> ratio {result['speedup_vs_taps']:.1f}x (max difference {agree:.1e} of peak)"
+    )
     if args.full:
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()

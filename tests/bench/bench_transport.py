@@ -43,7 +43,20 @@ def rf_frames(n: int) -> list[bytes]:
     out = []
     for k in range(n):
         block = data[k % len(data)]
-        h = {"kind": "rf", "session": "bench", "seq": k, "stamp_ns": time.time_ns(), "unit": "A", "volume": k, "event0": 9 * k, "tx_index": list(range(9)), "trigger_ns": [0] * 9, "unit_clock_ns": [0] * 9, "fs_hz": 15.625e6, "t0_s": 3.456e-6}
+        h = {
+            "kind": "rf",
+            "session": "bench",
+            "seq": k,
+            "stamp_ns": time.time_ns(),
+            "unit": "A",
+            "volume": k,
+            "event0": 9 * k,
+            "tx_index": list(range(9)),
+            "trigger_ns": [0] * 9,
+            "unit_clock_ns": [0] * 9,
+            "fs_hz": 15.625e6,
+            "t0_s": 3.456e-6,
+        }
         out.append(frame.encode(h, np.ascontiguousarray(block)))
     return out
 
@@ -158,7 +171,14 @@ def acquire_fast(config: Path, tree: Path = REPO) -> dict:
     info = inspect(out)
     rf = [info.topics[topics.rf(cfg.name, u.name)] for u in cfg.units]
     span = max(t.last_log_ns for t in rf) - min(t.first_log_ns for t in rf)
-    result = {"exit": r.returncode, "wall_s": wall, "volumes": min(t.messages for t in rf), "lost": sum(t.lost for t in rf), "volumes_per_s": min(t.messages for t in rf) / (span / 1e9), "gb_s": sum(t.bytes for t in rf) / (span / 1e9) / 1e9}
+    result = {
+        "exit": r.returncode,
+        "wall_s": wall,
+        "volumes": min(t.messages for t in rf),
+        "lost": sum(t.lost for t in rf),
+        "volumes_per_s": min(t.messages for t in rf) / (span / 1e9),
+        "gb_s": sum(t.bytes for t in rf) / (span / 1e9) / 1e9,
+    }
     out.unlink()
     return result
 
@@ -187,7 +207,9 @@ def main(argv=None) -> dict:
     for shm in (True, False):
         r = zenoh_throughput(args.blocks, shm)
         label = "zenoh SHM on " if shm else "zenoh SHM off"
-        print(f"{label}: {r['gb_s']:.2f} GB/s, {r['blocks_s']:.0f} blocks/s, lost {r['lost']}, in order {r['order_ok']}; {r['gb_s'] / copy:.2f} of memcpy, {r['gb_s'] / 2.36:.2f}x the paper's 2.36 GB/s")
+        print(
+            f"{label}: {r['gb_s']:.2f} GB/s, {r['blocks_s']:.0f} blocks/s, lost {r['lost']}, in order {r['order_ok']}; {r['gb_s'] / copy:.2f} of memcpy, {r['gb_s'] / 2.36:.2f}x the paper's 2.36 GB/s"
+        )
         results[f"zenoh_shm_{int(shm)}"] = r
     if args.acquire:
         trees = {"this code": REPO} | ({"against": Path(args.against).resolve()} if args.against else {})
@@ -196,7 +218,10 @@ def main(argv=None) -> dict:
             for name, tree in trees.items():
                 a = acquire_fast(Path(args.acquire).resolve(), tree)
                 runs[name].append(a)
-                print(f"acquire {args.acquire} (fast), {name} ({tree}): exit {a['exit']}, {a['volumes']} volumes, lost {a['lost']}, {a['volumes_per_s']:.0f} volumes/s, {a['gb_s']:.2f} GB/s recorded, wall {a['wall_s']:.0f} s", flush=True)
+                print(
+                    f"acquire {args.acquire} (fast), {name} ({tree}): exit {a['exit']}, {a['volumes']} volumes, lost {a['lost']}, {a['volumes_per_s']:.0f} volumes/s, {a['gb_s']:.2f} GB/s recorded, wall {a['wall_s']:.0f} s",
+                    flush=True,
+                )
         medians = {name: statistics.median(a["volumes_per_s"] for a in r) for name, r in runs.items()}
         for name, m in medians.items():
             print(f"acquire median, {name}: {m:.0f} volumes/s")

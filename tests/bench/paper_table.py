@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 from acquisition.config import builtin_config_path
-from acquisition.report import error_table, motion_error_um, read_results
 from acquisition.export import recorded_config
 from acquisition.pipeline import processing_grid
+from acquisition.report import error_table, motion_error_um, read_results
 
 RUNS = (  # name, [sim] motion, [processing] motion, the paper's mean / p75 error [um]
     ("no motion", "none", "none", (7.5, 11.0)),
@@ -69,7 +69,9 @@ def main(argv=None) -> list[dict]:
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         motion = f"{r['motion_rms_um']:.1f}" if r["motion_rms_um"] is not None else "-"
-        print(f"| {r['run']} | {r['mean_um']:.1f} ({r['paper_mean_um']:g}) | {r['p75_um']:.1f} ({r['paper_p75_um']:g}) | {r['max_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['paired']} | {motion} |")
+        print(
+            f"| {r['run']} | {r['mean_um']:.1f} ({r['paper_mean_um']:g}) | {r['p75_um']:.1f} ({r['paper_p75_um']:g}) | {r['max_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['paired']} | {motion} |"
+        )
     return rows
 
 

@@ -16,11 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers import safety
-from drivers.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus
+from drivers.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus, crc32
 from drivers.settings import MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.sim_cache import RenderedSession
 from drivers.trigger import TriggerLine
-from recordings.frame import crc32
 
 S = UnitState
 # The commands a unit accepts, by state (anything else is refused, naming both).

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
+from isal.isal_zlib import crc32 as _isal_crc32
 
 from drivers.settings import ProbeSettings, SequenceSettings, UnitSettings
-from recordings.frame import crc32
 
 
 class UnitState(enum.Enum):
@@ -67,6 +67,12 @@ class Block:
     t0_s: float
     data: np.ndarray  # int16 [n_tx, 256, n_samples], hardware delays already removed
     crc32: int  # computed by the unit over ``data`` as it left its memory
+
+
+def crc32(data: np.ndarray) -> int:
+    """The unit's block CRC: CRC-32 (IEEE 802.3, zlib's value) of the data's bytes in C
+    order (isal: ~10x zlib's speed on 3.5 MB blocks)."""
+    return _isal_crc32(np.ascontiguousarray(data).reshape(-1).view(np.uint8)) & 0xFFFFFFFF
 
 
 def verified(block: Block | None) -> Block | None:

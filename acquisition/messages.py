@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import secrets
 import time
+from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
 from acquisition.config import SessionConfig
 from drivers.interface import Block
-from recordings import frame
+from recordings import frame, topics
 
 
 class Sequencer:
@@ -81,3 +83,24 @@ def motion_frame(common: dict, volume: int, matrix: np.ndarray, stage: str, qual
 
 def loc_frame(common: dict, volume: int, rows: np.ndarray) -> bytes:
     return frame.encode({**common, "volume": volume}, np.ascontiguousarray(rows, np.float32).reshape(-1, 7))
+
+
+Encoder = Callable[[dict], bytes]  # the common header in, the frame out
+
+
+def volume_result_frames(session: str, volume: int, result, grid, n_tx: int, with_iq: bool) -> list[tuple[str, str, Encoder]]:
+    """The frames of one processed volume as (key, kind, encoder): its B-mode volume, its
+    IQ volume with ``with_iq``, its motion estimate where one ran. ``result``: a
+    :class:`acquisition.pipeline.VolumeResult`. The live processing node and the offline
+    reprocessing write these same frames; each gives the header (and so the seq)."""
+    modes = (("bmode", result.bmode),) + ((("iq", result.iq),) if with_iq else ())
+    out = [(topics.volume(session, mode), "volume", partial(volume_frame, volume=volume, mode=mode, grid=grid, n_tx=n_tx, data=data)) for mode, data in modes]
+    if result.stage != "none":
+        out.append((topics.motion(session), "motion", partial(motion_frame, volume=volume, matrix=result.matrix, stage=result.stage, quality=result.quality)))
+    return out
+
+
+def loc_result_frames(session: str, locs) -> list[tuple[int, int, str, str, Encoder]]:
+    """The loc frames of a localized ensemble ``locs`` (volume, rows) as (volume, rows
+    found, key, kind, encoder)."""
+    return [(volume, len(rows), topics.loc(session), "loc", partial(loc_frame, volume=volume, rows=rows)) for volume, rows in locs]

@@ -51,9 +51,9 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
             _write(out, key, data, frame.decode(data, verify_crc=False), log_time.get(volume, time.time_ns()), time.time_ns())
 
         def publish_locs(locs) -> None:
-            for volume, rows in locs:
-                put(topics.loc(s), "loc", lambda h, v=volume, r=rows: messages.loc_frame(h, v, r), volume)
-                counts["localizations"] += len(rows)
+            for volume, found, key, kind, encode in messages.loc_result_frames(s, locs):
+                put(key, kind, encode, volume)
+                counts["localizations"] += found
 
         out.set_session(json.dumps(cfg.to_dict()))
         for m in frame_messages(iter_frames(src)):
@@ -70,10 +70,8 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
             for volume, halves in done:
                 log_time[volume] = m.log_time_ns
                 r = pipeline.volume(volume, halves)
-                for mode, data in (("bmode", r.bmode),) + ((("iq", r.iq),) if with_iq else ()):
-                    put(topics.volume(s, mode), "volume", lambda h, v=volume, md=mode, d=data: messages.volume_frame(h, v, md, pipeline.grid, cfg.sequence.n_tx, d), volume)
-                if r.stage != "none":
-                    put(topics.motion(s), "motion", lambda h, v=volume, r=r: messages.motion_frame(h, v, r.matrix, r.stage, r.quality), volume)
+                for key, kind, encode in messages.volume_result_frames(s, volume, r, pipeline.grid, cfg.sequence.n_tx, with_iq):
+                    put(key, kind, encode, volume)
                 counts["volumes"] += 1
                 bar.update(counts["volumes"])
                 if pipeline.ready():

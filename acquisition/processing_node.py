@@ -207,23 +207,17 @@ class ProcessingNode:
     def _process(self, volume: int, halves) -> None:
         p = self.pipeline
         r = p.volume(volume, halves)
-        s = self.cfg.name
-        for mode, data in (("bmode", r.bmode),) + ((("iq", r.iq),) if self.with_iq else ()):
-            key = topics.volume(s, mode)
-            self.node.put(key, messages.volume_frame(self.node.header("volume", key), volume, mode, p.grid, self.cfg.sequence.n_tx, data))
-        if r.stage != "none":
-            key = topics.motion(s)
-            self.node.put(key, messages.motion_frame(self.node.header("motion", key), volume, r.matrix, r.stage, r.quality))
+        for key, kind, encode in messages.volume_result_frames(self.cfg.name, volume, r, p.grid, self.cfg.sequence.n_tx, self.with_iq):
+            self.node.put(key, encode(self.node.header(kind, key)))
         with self._cv:
             self.counts["processed"] += 1
         if p.ready():
             self._publish_locs(*p.localize())
 
     def _publish_locs(self, locs, info) -> None:
-        key = topics.loc(self.cfg.name)
-        for volume, rows in locs:
-            self.node.put(key, messages.loc_frame(self.node.header("loc", key), volume, rows))
-            self.counts["localizations"] += len(rows)
+        for _, found, key, kind, encode in messages.loc_result_frames(self.cfg.name, locs):
+            self.node.put(key, encode(self.node.header(kind, key)))
+            self.counts["localizations"] += found
         if info.get("dropped_volumes"):
             self.counts["unfiltered"] += info["dropped_volumes"]
 

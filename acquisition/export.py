@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.config import SessionConfig
-from recordings import frame, topics
+from acquisition.recorded import recorded_config
+from recordings import topics
 from recordings.export import ArrayGeometry, ExportSummary, export_uff
-from recordings.mcap_io import iter_frames, read_metadata
+from recordings.mcap_io import iter_frames
 from recordings.replay import frame_messages
 
 
@@ -32,17 +33,6 @@ def array_geometry(cfg: SessionConfig) -> ArrayGeometry:
         pulse_cycles=seq.pulse_cycles,
         unit_elements={u.name: cfg.probe.array_indices(u.elements) for u in cfg.units},
     )
-
-
-def recorded_config(path: Path) -> SessionConfig:
-    """The session config a recording carries (metadata record, else its config frame)."""
-    meta = read_metadata(path)
-    if meta.get("config"):
-        return SessionConfig.from_dict(meta["config"], source=f"{path} (metadata)")
-    for m in frame_messages(iter_frames(path)):
-        if m.topic.endswith("/config"):
-            return SessionConfig.from_dict(frame.decode(m.data).header["config"], source=f"{path} ({m.topic})")
-    raise frame.FrameError(f"{path}: no session config in the recording (neither metadata nor a config frame)", "header")
 
 
 def export_recording(path: Path, out: Path) -> ExportSummary:

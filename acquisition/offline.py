@@ -16,10 +16,10 @@ import time
 from pathlib import Path
 
 from acquisition import messages
-from acquisition.export import recorded_config
 from acquisition.messages import Sequencer, common_header
 from acquisition.pipeline import Pipeline
 from acquisition.progress import Progress
+from acquisition.recorded import recorded_config
 from acquisition.recorder_node import software_version
 from drivers.sync import Synchronizer
 from recordings import frame, topics

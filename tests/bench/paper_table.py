@@ -19,8 +19,8 @@ import time
 from pathlib import Path
 
 from acquisition.config import builtin_config_path
-from acquisition.export import recorded_config
 from acquisition.pipeline import processing_grid
+from acquisition.recorded import recorded_config
 from acquisition.report import error_table, motion_error_um, read_results
 
 RUNS = (  # name, [sim] motion, [processing] motion, the paper's mean / p75 error [um]

@@ -165,7 +165,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
         failure: tuple[str, str] | None = None  # (event code, message)
         complete = False  # every volume acquired: the processing node may take them all in
         from acquisition.driver_node import default_sync_path
-        from drivers.trigger import reset_shared
+        from drivers.unit.trigger import reset_shared
 
         sync = default_sync_path(cfg, run)
         try:

@@ -31,7 +31,7 @@ from acquisition.config import (
 )
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.network import NetworkError
-from drivers.interface import UnitError
+from drivers.unit.interface import UnitError
 from recordings.frame import FrameError
 from recordings.mcap_io import RecordingError
 from recordings.storage import DiskSpaceError, check_fits, free_bytes

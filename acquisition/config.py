@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers import safety
-from drivers.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.unit import safety
+from drivers.unit.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
 from processing import acoustics, probe
 
 SCENES = ("points", "wire", "speckle", "paper")

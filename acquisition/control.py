@@ -19,7 +19,7 @@ two reads (:meth:`DriverControl.serve`), so a unit is only ever commanded from o
 a USB handle is not shared with zenoh's callback threads.
 
 A slave also checks each block's trigger timecodes against its own count
-(:class:`drivers.sync.TriggerCount`): a trigger it missed raises ``missed_trigger`` with
+(:class:`acquisition.sync.TriggerCount`): a trigger it missed raises ``missed_trigger`` with
 the volume, without the processing node (which may be disabled). In stream mode it then
 reads nothing for up to REARM_WAIT_S, waiting to be re-armed (``acquisition.realign``):
 its blocks are misaligned until then, and in fast pacing its reads are what fire the
@@ -34,9 +34,9 @@ import time
 from dataclasses import dataclass
 
 from acquisition.node import Node
-from drivers.interface import Block, UnitDriver, UnitError
-from drivers.settings import SequenceSettings, UnitSettings
-from drivers.sync import TriggerCount
+from acquisition.sync import TriggerCount
+from drivers.unit.interface import Block, UnitDriver, UnitError
+from drivers.unit.settings import SequenceSettings, UnitSettings
 from recordings import topics
 
 MAX_COMMAND_BYTES = 1024

@@ -23,7 +23,7 @@ from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.control import DriverControl
 from acquisition.network import open_session
 from acquisition.node import Node, query_config
-from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
+from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
 from recordings import frame, topics
 
 SLAVE_ARM_TIMEOUT_S = 30.0  # how long a master waits for its slave before giving up
@@ -36,7 +36,7 @@ SUBSCRIBER_WAIT_S = 10.0  # before the first block, for the recorder's subscript
 def default_sync_path(cfg: SessionConfig, run: str | None) -> Path:
     """Where two simulated units of a run on this host share their trigger line (one per
     run: two sessions of one name must not fire each other's units)."""
-    from drivers.sim_cache import cache_root
+    from drivers.sim.cache import cache_root
 
     root = cache_root(cfg.sim.cache_dir)
     root.mkdir(parents=True, exist_ok=True)
@@ -51,18 +51,18 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
     their trigger line through ``sync_path`` across the driver processes."""
     unit = cfg.unit(unit_name)
     if unit.backend == "usb" and not unit.virtual_device:
-        from drivers.usb_backend import UsbUnit
+        from drivers.usb_link.backend import UsbUnit
 
         return UsbUnit(unit.name, unit.serial), None
     from acquisition.simulation import render
-    from drivers.sim_backend import SimulatedUnit, simulated_hardware
+    from drivers.sim.backend import SimulatedUnit, simulated_hardware
 
     rendered = render(cfg)
     hardware = simulated_hardware((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path, cfg.link.memory_bytes)[unit_name]
     if unit.backend == "sim":
         return SimulatedUnit(hardware), rendered
-    from drivers.usb_backend import UsbUnit
-    from drivers.virtual_usb import VirtualBus
+    from drivers.usb_link.backend import UsbUnit
+    from drivers.usb_link.virtual import VirtualBus
 
     bus = VirtualBus()
     bus.plug(hardware, unit.serial)

@@ -14,7 +14,7 @@ from functools import partial
 import numpy as np
 
 from acquisition.config import SessionConfig
-from drivers.interface import Block
+from drivers.unit.interface import Block
 from recordings import frame, topics
 
 

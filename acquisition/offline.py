@@ -3,7 +3,7 @@ through the processing pipeline, as fast as possible.
 
 The input's frames are copied verbatim (same keys, times and bytes) except earlier
 processing results (``volume``, ``motion``, ``loc``), which are replaced; each volume whose
-two halves pair up (:class:`drivers.sync.Synchronizer`) gains a ``volume/bmode`` frame
+two halves pair up (:class:`acquisition.sync.Synchronizer`) gains a ``volume/bmode`` frame
 (and ``volume/iq`` with ``--iq``) and a ``motion`` frame, and every volume of a filtered
 ensemble its ``loc`` frame: the same :class:`acquisition.pipeline.Pipeline` as the live
 node, without skipping. The ``/viz`` topics are derived anew, as the recorder does.
@@ -21,7 +21,7 @@ from acquisition.pipeline import Pipeline
 from acquisition.progress import Progress
 from acquisition.recorded import recorded_config
 from acquisition.recorder_node import software_version
-from drivers.sync import Synchronizer
+from acquisition.sync import Synchronizer
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages

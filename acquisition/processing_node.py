@@ -1,7 +1,7 @@
 """``ulaop process``: the live processing node.
 
 It subscribes to both units' ``rf``, pairs the halves of each volume (same volume index,
-equal ``trigger_ns``, unit clocks watched: :class:`drivers.sync.Synchronizer`), and runs the session's
+equal ``trigger_ns``, unit clocks watched: :class:`acquisition.sync.Synchronizer`), and runs the session's
 :class:`acquisition.pipeline.Pipeline` on a worker thread, publishing ``volume/bmode``
 (and ``volume/iq``), ``motion``, ``loc`` and its ``status``.
 
@@ -30,7 +30,7 @@ from acquisition.config import SessionConfig, acquisition_mode, derived_figures
 from acquisition.network import received_bytes
 from acquisition.node import HELD_SEQ, Node, query_config
 from acquisition.pipeline import Pipeline
-from drivers.sync import DEFAULT_MAX_PENDING, Synchronizer
+from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
 from recordings import frame, topics
 
 QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each for the paper)

@@ -19,7 +19,7 @@ from scipy.optimize import linear_sum_assignment
 
 from acquisition.pipeline import processing_grid
 from acquisition.recorded import recorded_config
-from drivers.scenes import VESSEL_S, VESSEL_Y
+from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 from processing import superres
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames

@@ -9,10 +9,10 @@ from pathlib import Path
 
 from acquisition import messages
 from acquisition.config import SessionConfig
-from drivers.interface import Block, BlockCorrupt
-from drivers.sim_backend import SimulatedUnit, simulated_units
-from drivers.sim_cache import RenderedSession, render_session
-from drivers.simulator import SessionPhysics
+from drivers.sim.backend import SimulatedUnit, simulated_units
+from drivers.sim.cache import RenderedSession, render_session
+from drivers.sim.simulator import SessionPhysics
+from drivers.unit.interface import Block, BlockCorrupt
 
 
 def session_physics(cfg: SessionConfig) -> SessionPhysics:

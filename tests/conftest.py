@@ -10,7 +10,7 @@ import pytest
 
 from acquisition.config import SessionConfig, builtin_config_path, load_config
 from acquisition.simulation import session_physics
-from drivers.sim_cache import RenderedSession, render_session
+from drivers.sim.cache import RenderedSession, render_session
 from tests.nodes import REPO, reap_nodes, session_name
 
 

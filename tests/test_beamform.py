@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from acquisition.config import builtin_config_path, load_config
-from drivers.settings import SimSettings
-from drivers.simulator import SessionPhysics
+from drivers.sim.simulator import SessionPhysics
+from drivers.unit.settings import SimSettings
 from processing.beamform import VolumeGrid, cuda_available, das_beamform, resolve_backend, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6

@@ -1,4 +1,4 @@
-"""Specifications of the microbubble echo (drivers.bubble), checked against independent
+"""Specifications of the microbubble echo (drivers.sim.bubble), checked against independent
 computations: a hand-linearised Marmottant oscillator solved in the frequency domain,
 Minnaert's frequency, and spectra and zero crossings measured on the output."""
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.signal import hilbert
 
-from drivers.bubble import (
+from drivers.sim.bubble import (
     ShellParameters,
     bubble_radius,
     marmottant_echo,

@@ -546,7 +546,7 @@ def test_processing_box_defaults_to_the_imaged_box_and_the_paper_box_holds_the_v
     assert paper.shape == (51, 31, 71)
     lo = np.array([a[0] for a in paper.axes()])
     hi = np.array([a[-1] for a in paper.axes()])
-    # the vessels' extent (drivers/scenes.py) plus the simulated probe motion's 0.4 mm
+    # the vessels' extent (drivers/sim/scenes.py) plus the simulated probe motion's 0.4 mm
     vessels_lo, vessels_hi = np.array([-3.0, -0.8, 11.5]) * 1e-3, np.array([3.0, 1.4, 16.0]) * 1e-3
     assert np.all(lo <= vessels_lo - 4e-4) and np.all(hi >= vessels_hi + 4e-4)
 

@@ -10,7 +10,7 @@ import pytest
 from acquisition.control import MAX_COMMAND_BYTES, CommandError, DriverControl, encode_command, parse_command, parse_reply
 from acquisition.network import open_session
 from acquisition.node import Node
-from drivers.sim_backend import simulated_units
+from drivers.sim.backend import simulated_units
 from recordings import topics
 from tests.nodes import free_endpoint
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from acquisition.config import builtin_config_path, load_config
-from drivers.settings import SimSettings
-from drivers.simulator import SessionPhysics
+from drivers.sim.simulator import SessionPhysics
+from drivers.unit.settings import SimSettings
 from processing import acoustics
 from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
 from processing.localization import (

@@ -11,9 +11,9 @@ import pytest
 from scipy.signal import hilbert
 
 from acquisition.config import builtin_config_path, load_config
-from drivers import scenes
-from drivers.settings import SimSettings
-from drivers.simulator import SessionPhysics
+from drivers.sim import scenes
+from drivers.sim.simulator import SessionPhysics
+from drivers.unit.settings import SimSettings
 from processing import acoustics
 
 C = 1540.0

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from drivers.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
+from acquisition.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
 
 
 def block(volume, offset_ns=0):

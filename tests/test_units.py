@@ -1,6 +1,6 @@
 """The driver specification: one suite that every ULA-OP 256 backend must pass.
 
-Every test here talks to units only through :class:`drivers.interface.UnitDriver`, built by
+Every test here talks to units only through :class:`drivers.unit.interface.UnitDriver`, built by
 the ``make_units`` factory for each backend in :data:`BACKENDS` (python-microscope's
 testsuite idea): the simulated backend today, the USB backend over a virtual device when
 it lands, the same specification for both. Expected values are computed here, from the
@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 
 from acquisition.config import builtin_config_path, parse_config
-from drivers import motion
-from drivers.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitState, UnitStateError
-from drivers.safety import MAX_TEMPERATURE_C
-from drivers.settings import FaultSettings, LinkSettings
-from drivers.sim_backend import simulated_hardware, simulated_units
-from drivers.usb_backend import UsbUnit
-from drivers.virtual_usb import VirtualBus
+from drivers.sim import motion
+from drivers.sim.backend import simulated_hardware, simulated_units
+from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitState, UnitStateError
+from drivers.unit.safety import MAX_TEMPERATURE_C
+from drivers.unit.settings import FaultSettings, LinkSettings
+from drivers.usb_link.backend import UsbUnit
+from drivers.usb_link.virtual import VirtualBus
 
 READ_TIMEOUT_S = 2.0  # generous: a healthy read in these tests waits at most a few ms
 RECONNECT_TIMEOUT_S = 1.0  # the USB driver's wait for a unit that left the bus

@@ -12,11 +12,11 @@ import pytest
 import usb.core
 import usb.util
 
-from drivers import usb_protocol as proto
-from drivers.interface import Block, DeviceLost, UnitState, UnitStateError
-from drivers.sim_backend import simulated_hardware
-from drivers.usb_backend import UsbUnit
-from drivers.virtual_usb import VirtualBus
+from drivers.sim.backend import simulated_hardware
+from drivers.unit.interface import Block, DeviceLost, UnitState, UnitStateError
+from drivers.usb_link import protocol as proto
+from drivers.usb_link.backend import UsbUnit
+from drivers.usb_link.virtual import VirtualBus
 
 
 @pytest.fixture

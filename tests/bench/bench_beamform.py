@@ -44,9 +44,9 @@ import numpy as np
 from acquisition import messages
 from acquisition.config import builtin_config_path, load_config
 from acquisition.export import array_geometry
-from drivers.interface import Block
-from drivers.settings import SimSettings
-from drivers.simulator import SessionPhysics
+from drivers.sim.simulator import SessionPhysics
+from drivers.unit.interface import Block
+from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
 from processing.beamform import VolumeGrid, beamform_rf, das_beamform, rf_to_iq
 from recordings.export import export_uff

@@ -4,7 +4,7 @@
 
 Workload: speckle B-mode volumes (51 x 31 x 71 voxels of 150 x 150 x 100 um, x in
 +-3.75 mm, y in +-2.25 mm, z 10.5-17.5 mm; the synthesis of tests/test_motion.py) seen
-by a probe following ``drivers.motion.handheld_poses`` (384 um peak over 1 s). Volume k
+by a probe following ``drivers.sim.motion.handheld_poses`` (384 um peak over 1 s). Volume k
 is the k * stride-th of the 333 volumes/s sequence, so the default 50 volumes span 0.9 s
 of motion (frame-to-frame steps six times those at the full rate); each decorrelates
 from the reference (volume 0) by a uniform 10-30 % (1 - normalised correlation of the
@@ -37,7 +37,7 @@ import time
 import numba
 import numpy as np
 
-from drivers.motion import handheld_poses
+from drivers.sim.motion import handheld_poses
 from processing.motion import MotionTracker
 from tests.test_motion import GRID, SpeckleScene, displacement_error
 

@@ -21,8 +21,8 @@ import numpy as np
 
 from acquisition.config import builtin_config_path, load_config
 from acquisition.simulation import session_physics
-from drivers import echoes
-from drivers.sim_cache import render_session
+from drivers.sim import echoes
+from drivers.sim.cache import render_session
 from processing import acoustics
 from processing.transforms import apply_pose, invert_pose
 

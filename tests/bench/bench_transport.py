@@ -65,7 +65,7 @@ def _rendered_rf() -> np.ndarray:
     try:
         from acquisition.config import builtin_config_path, load_config
         from acquisition.simulation import session_physics
-        from drivers.sim_cache import cache_root, open_rendered, physics_key
+        from drivers.sim.cache import cache_root, open_rendered, physics_key
 
         phys = session_physics(load_config(builtin_config_path("paper")))
         done = open_rendered(cache_root() / physics_key(phys), ("A", "B"))

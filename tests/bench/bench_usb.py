@@ -23,10 +23,10 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from acquisition.config import builtin_config_path, load_config  # noqa: E402
-from drivers.sim_backend import SimulatedUnit, simulated_hardware  # noqa: E402
-from drivers.sim_cache import RenderedSession  # noqa: E402
-from drivers.usb_backend import UsbUnit  # noqa: E402
-from drivers.virtual_usb import VirtualBus  # noqa: E402
+from drivers.sim.backend import SimulatedUnit, simulated_hardware  # noqa: E402
+from drivers.sim.cache import RenderedSession  # noqa: E402
+from drivers.usb_link.backend import UsbUnit  # noqa: E402
+from drivers.usb_link.virtual import VirtualBus  # noqa: E402
 
 LINK_BYTES_S = 4.0e8  # what one unit's USB 3.0 link carries: the figure to compare with
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.simulator import SessionPhysics
+from drivers.sim.simulator import SessionPhysics
 
 PHYSICS_VERSION = "2"  # bump when a change to the physics changes rendered data
 

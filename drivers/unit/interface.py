@@ -16,7 +16,7 @@ from types import MappingProxyType
 import numpy as np
 from isal.isal_zlib import crc32 as _isal_crc32
 
-from drivers.settings import ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.settings import ProbeSettings, SequenceSettings, UnitSettings
 
 
 class UnitState(enum.Enum):
@@ -104,7 +104,7 @@ class UnitDriver(abc.ABC):
 
     @abc.abstractmethod
     def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
-        """Check the sequence against the probe's limits (:mod:`drivers.safety`), then load
+        """Check the sequence against the probe's limits (:mod:`drivers.unit.safety`), then load
         it and the receive settings (idle or stopped -> configured). ``mode``: "stream"
         (blocks as they are acquired) or "burst" (the whole session into the unit's
         memory first). Nothing that was not checked here can be armed."""

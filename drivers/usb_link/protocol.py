@@ -2,8 +2,8 @@
 
 The vendor's own protocol is not public; this module is the one place that knows the
 framing, so adapting to the real firmware means rewriting this file only. Both sides use
-it: the host driver (:mod:`drivers.usb_backend`) and the virtual device
-(:mod:`drivers.virtual_usb`).
+it: the host driver (:mod:`drivers.usb_link.backend`) and the virtual device
+(:mod:`drivers.usb_link.virtual`).
 
 - Commands are vendor control transfers on endpoint 0. A refused command STALLs the
   control pipe; the host then asks ``LAST_ERROR`` why.
@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from drivers.interface import Block, DeviceLost, UnitError, UnitFault, UnitState, UnitStateError
-from drivers.settings import MODES, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.interface import Block, DeviceLost, UnitError, UnitFault, UnitState, UnitStateError
+from drivers.unit.settings import MODES, ProbeSettings, SequenceSettings, UnitSettings
 
 # Placeholder identity (pid.codes test VID): set these to the firmware's.
 VENDOR_ID = 0x1209

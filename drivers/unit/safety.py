@@ -8,8 +8,8 @@ model), so a host bug cannot fire outside the probe's limits either.
 
 from __future__ import annotations
 
-from drivers.interface import UnitStateError
-from drivers.settings import ProbeSettings, SequenceSettings
+from drivers.unit.interface import UnitStateError
+from drivers.unit.settings import ProbeSettings, SequenceSettings
 
 # Front-end temperature at which a unit trips and stops transmitting.
 MAX_TEMPERATURE_C = 55.0

@@ -3,7 +3,7 @@
 :class:`SessionPhysics` renders any volume on its own (every random draw is a pure
 function of the seed and the volume index), for both units at once, as int16 per unit in
 SPEC section 3 timing. :func:`render_session` renders a whole session ahead into the
-cache (:mod:`drivers.sim_cache`) so that playback can keep 333 volumes/s.
+cache (:mod:`drivers.sim.cache`) so that playback can keep 333 volumes/s.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from drivers import bubble, echoes, motion, scenes
-from drivers.settings import ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.sim import bubble, echoes, motion, scenes
+from drivers.unit.settings import ProbeSettings, SequenceSettings, SimSettings, UnitSettings
 from processing import acoustics
 from processing.transforms import apply_pose, invert_pose
 
@@ -108,7 +108,7 @@ class SessionPhysics:
     def bubble_waveform(self) -> echoes.EchoWaveform:
         """The bubble's received echo, solved once per session for the transmitted burst.
 
-        The Marmottant echo (drivers.bubble) at the drive pressure, passed through the
+        The Marmottant echo (drivers.sim.bubble) at the drive pressure, passed through the
         receive response (the same Gaussian band-pass as the burst, so that a linear point
         scatterer gives exactly a(t)), scaled so its envelope peak is ``bubble_gain_db``
         above a unit tissue scatterer's. The linear model uses a(t) itself.

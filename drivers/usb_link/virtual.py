@@ -3,9 +3,9 @@
 :class:`VirtualBus` is a pyusb backend (``usb.backend.IBackend``): ``usb.core.find(backend=
 bus)`` returns ordinary ``usb.core.Device`` objects, and every descriptor read, control
 and bulk transfer of the USB driver goes through pyusb's own code to here. Behind each
-device is a :class:`~drivers.device_model.SimulatedHardware`, the same unit model the
+device is a :class:`~drivers.unit.device_model.SimulatedHardware`, the same unit model the
 simulated backend calls in-process, serving the device side of
-:mod:`drivers.usb_protocol`. Only the hardware is virtual: errors come back as pyusb's
+:mod:`drivers.usb_link.protocol`. Only the hardware is virtual: errors come back as pyusb's
 ``USBError`` with libusb's codes (timeout, pipe, no device), so the driver's recovery is
 the code that will meet a real unit.
 """
@@ -22,9 +22,9 @@ import usb.core
 import usb.util
 from usb.backend.libusb1 import LIBUSB_ERROR_NO_DEVICE, LIBUSB_ERROR_PIPE
 
-from drivers import usb_protocol as proto
-from drivers.device_model import EndpointStall, LinkDown, SimulatedHardware
-from drivers.interface import DeviceLost, UnitError, UnitState
+from drivers.unit.device_model import EndpointStall, LinkDown, SimulatedHardware
+from drivers.unit.interface import DeviceLost, UnitError, UnitState
+from drivers.usb_link import protocol as proto
 
 # libusb's error codes, as its pyusb backend reports them
 _TIMEOUT = ("Operation timed out", -7, errno.ETIMEDOUT)

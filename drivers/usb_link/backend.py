@@ -24,10 +24,10 @@ import usb.core
 import usb.util
 from usb.backend.libusb1 import LIBUSB_ERROR_NO_DEVICE, LIBUSB_ERROR_PIPE
 
-from drivers import safety
-from drivers import usb_protocol as proto
-from drivers.interface import Block, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus, verified
-from drivers.settings import ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit import safety
+from drivers.unit.interface import Block, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus, verified
+from drivers.unit.settings import ProbeSettings, SequenceSettings, UnitSettings
+from drivers.usb_link import protocol as proto
 
 RECONNECT_TIMEOUT_S = 5.0  # how long a unit may be off the bus before it counts as lost
 RECONNECT_POLL_S = 0.05

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.settings import UnitSettings
+from drivers.unit.settings import UnitSettings
 
 # How many newer volumes a half waits for its partner: the two units' readouts drift
 # apart by tens of volumes under back-pressure (55 seen in a paper session on 2 cores).

@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from drivers import safety
-from drivers.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus, crc32
-from drivers.settings import MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
-from drivers.sim_cache import RenderedSession
-from drivers.trigger import TriggerLine
+from drivers.unit import safety
+from drivers.unit.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus, crc32
+from drivers.unit.settings import MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.trigger import TriggerLine
 
 S = UnitState
 # The commands a unit accepts, by state (anything else is refused, naming both).
@@ -84,10 +85,19 @@ class _Pending:
     release_after: int  # deliver once this many later blocks were acquired
 
 
+class ChannelData(Protocol):
+    """What a simulated unit plays back (``drivers.sim.cache.RenderedSession`` is one)."""
+
+    rf: Mapping[str, np.ndarray]  # unit -> int16 [volumes, n_tx, 256, n_samples]
+
+    @property
+    def volumes(self) -> int: ...
+
+
 class SimulatedHardware:
     """One simulated unit: the device side that a driver (in-process or over USB) talks to."""
 
-    def __init__(self, name: str, rendered: RenderedSession, trigger: TriggerLine, faults: FaultSettings = FaultSettings(), memory_bytes: float = LinkSettings.memory_bytes):
+    def __init__(self, name: str, rendered: ChannelData, trigger: TriggerLine, faults: FaultSettings = FaultSettings(), memory_bytes: float = LinkSettings.memory_bytes):
         self.name = name
         self.memory_bytes = memory_bytes
         self.machine = UnitStateMachine(name)

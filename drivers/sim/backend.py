@@ -1,7 +1,7 @@
 """The simulated backend: the driver interface over in-process simulated hardware.
 
 Only the IO differs from the USB backend: here a command is a method call on the
-:class:`~drivers.device_model.SimulatedHardware`; there it is a USB transfer served by the
+:class:`~drivers.unit.device_model.SimulatedHardware`; there it is a USB transfer served by the
 same model. The driver-side checks (CRC of every block, state errors) are the same.
 """
 
@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import time
 
-from drivers import safety
-from drivers.device_model import EndpointStall, LinkDown, SimulatedHardware
-from drivers.interface import Block, UnitDriver, UnitState, UnitStatus, verified
-from drivers.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
-from drivers.sim_cache import RenderedSession
-from drivers.trigger import TriggerLine
+from drivers.sim.cache import RenderedSession
+from drivers.unit import safety
+from drivers.unit.device_model import EndpointStall, LinkDown, SimulatedHardware
+from drivers.unit.interface import Block, UnitDriver, UnitState, UnitStatus, verified
+from drivers.unit.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.trigger import TriggerLine
 
 
 class SimulatedUnit(UnitDriver):

@@ -14,12 +14,11 @@ from __future__ import annotations
 import threading
 
 import foxglove
-import foxglove.messages as fm
 
 from acquisition.network import open_session, received_bytes
 from acquisition.node import Node
 from recordings import frame, topics
-from recordings.viz import MESSAGE_ENCODING, VIZ_TOPICS, viz_messages
+from recordings.viz import VIZ_TOPICS, message_encoding, viz_messages, viz_schema
 
 DEFAULT_PORT = 8765
 RECORDER_WAIT_S = 5.0
@@ -30,9 +29,7 @@ class ViewServer:
 
     def __init__(self, host: str, port: int, name: str):
         self.context = foxglove.Context()
-        self.channels = {
-            topic: foxglove.Channel(topic, schema=getattr(fm, schema.split(".", 1)[1]).get_schema(), message_encoding=MESSAGE_ENCODING, context=self.context) for topic, schema in VIZ_TOPICS.items()
-        }
+        self.channels = {topic: foxglove.Channel(topic, schema=viz_schema(schema), message_encoding=message_encoding(schema), context=self.context) for topic, schema in VIZ_TOPICS.items()}
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
 
     @property
@@ -98,7 +95,7 @@ def run_view(
         node = Node(z, session, "view", run)
         node.counters["port"] = view.port
         live = LiveView(node, view)
-        keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session)]
+        keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session), topics.status(session, "*")]
         subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), received_bytes(sample.payload))) for k in keys]
         node.wait_for_recorder(recorder_wait_s)  # if one is coming: its first status would be lost
         node.state = "running"

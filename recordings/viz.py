@@ -12,8 +12,11 @@ is the same for both users; only the caller decides log and publish times::
     truth              /viz/pose_truth       foxglove.FrameTransform "reference" -> "probe_truth"
                        /viz/truth_bubbles    foxglove.PointCloud     "reference"
     loc                /viz/loc              foxglove.PointCloud     "reference"
+    volume (bmode)     /viz/volume           foxglove.VoxelGrid      "probe"  uint8 "intensity", Z-Y-X
     event              /viz/log              foxglove.Log
-    status, rf, config (nothing)
+                       /viz/events           ulaop.Event (JSON)
+    status             /viz/status           ulaop.Status (JSON)
+    rf, config (nothing)
 
 Images: maximum-intensity projections of the volume along the missing axis, in dB, mapped
 linearly to 0..255 over a fixed window from ``max - dynamic_range_db`` (0) to the volume's
@@ -28,12 +31,22 @@ shear, which a FrameTransform cannot show), as a unit quaternion with ``w >= 0``
 translation is ``M[:3, 3]`` in metres. Every quaternion is written with all of x, y, z, w:
 foxglove-sdk's ``Quaternion()`` and a missing rotation both mean w = 0, not the identity.
 
-Messages are protobuf (``MESSAGE_ENCODING``), the bytes of ``foxglove.messages.X.encode()``;
-a recorder writes them on a channel with ``schema`` and ``message_encoding="protobuf"``.
+The voxel grid is the B-mode volume on the same 0..255 window as the MIPs, one byte per
+voxel, its lower-front-left corner (half a voxel before the first voxel's centre) as the
+grid's pose in the probe frame, so Foxglove's 3-D panel shows it where the MIPs say.
+
+Status and events are also JSON, with a JSON Schema (``JSON_SCHEMAS``), so that Foxglove's
+Plot panel reads ``/viz/status{node=="driver-A"}.counters.blocks`` and its Log panel
+filters ``/viz/events`` by code; the status's own header keys, verbatim.
+
+Messages are protobuf (``MESSAGE_ENCODING``), the bytes of ``foxglove.messages.X.encode()``,
+except the JSON ones (``JSON_ENCODING``); a recorder writes each on a channel with its
+``schema`` and its ``encoding``.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -52,6 +65,34 @@ POSE_TRUTH = f"{VIZ_PREFIX}/pose_truth"
 TRUTH_BUBBLES = f"{VIZ_PREFIX}/truth_bubbles"
 LOC = f"{VIZ_PREFIX}/loc"
 LOG = f"{VIZ_PREFIX}/log"
+VOLUME = f"{VIZ_PREFIX}/volume"
+STATUS = f"{VIZ_PREFIX}/status"
+EVENTS = f"{VIZ_PREFIX}/events"
+
+_NUMBERS = {"type": "object", "additionalProperties": {"type": "number"}}
+JSON_SCHEMAS: dict[str, dict] = {
+    "ulaop.Status": {
+        "title": "ulaop.Status",
+        "description": "A node's status frame (SPEC section 10.1): its state, counters and rates",
+        "type": "object",
+        "properties": {"stamp_ns": {"type": "integer"}, "node": {"type": "string"}, "state": {"type": "string"}, "counters": _NUMBERS, "rates": _NUMBERS},
+        "required": ["stamp_ns", "node", "state", "counters", "rates"],
+    },
+    "ulaop.Event": {
+        "title": "ulaop.Event",
+        "description": "An event frame (SPEC section 10.2); details: its other header keys",
+        "type": "object",
+        "properties": {
+            "stamp_ns": {"type": "integer"},
+            "node": {"type": "string"},
+            "level": {"type": "string"},
+            "code": {"type": "string"},
+            "message": {"type": "string"},
+            "details": {"type": "object"},
+        },
+        "required": ["stamp_ns", "level", "code", "message"],
+    },
+}
 
 # Every topic viz_messages can produce, with its schema name, for declaring channels up front.
 VIZ_TOPICS: dict[str, str] = {
@@ -63,9 +104,13 @@ VIZ_TOPICS: dict[str, str] = {
     TRUTH_BUBBLES: "foxglove.PointCloud",
     LOC: "foxglove.PointCloud",
     LOG: "foxglove.Log",
+    VOLUME: "foxglove.VoxelGrid",
+    STATUS: "ulaop.Status",
+    EVENTS: "ulaop.Event",
 }
 
-MESSAGE_ENCODING = "protobuf"  # MCAP message_encoding / WebSocket channel encoding of every /viz topic
+MESSAGE_ENCODING = "protobuf"  # MCAP message_encoding / WebSocket channel encoding of the foxglove schemas
+JSON_ENCODING = "json"  # ... of the JSON_SCHEMAS ones
 DYNAMIC_RANGE_DB = 50.0
 
 PROBE_FRAME = "probe"
@@ -73,7 +118,8 @@ PROBE_TRUTH_FRAME = "probe_truth"
 REFERENCE_FRAME = "reference"
 
 _LOG_LEVELS = {"info": fm.LogLevel.Info, "warning": fm.LogLevel.Warning, "error": fm.LogLevel.Error}
-_SILENT_KINDS = frozenset({"status", "rf", "config"})
+_SILENT_KINDS = frozenset({"rf", "config"})
+_EVENT_KEYS = frozenset({"kind", "session", "seq", "stamp_ns", "run", "level", "code", "message", "node"})
 
 # Loc columns (SPEC section 4): x, y, z probe frame, x, y, z reference frame, amplitude.
 _LOC_COLUMNS = 7
@@ -88,8 +134,9 @@ class VizMessage:
     Attributes
     ----------
     topic : a ``/viz/...`` topic (see ``VIZ_TOPICS``).
-    schema : the foxglove well-known schema (protobuf FileDescriptorSet) of ``data``.
-    data : the protobuf-encoded message.
+    schema : the schema of ``data``: a foxglove well-known one (protobuf
+        FileDescriptorSet) or one of JSON_SCHEMAS (encoding "jsonschema").
+    data : the encoded message.
     stamp_ns : the source frame's ``stamp_ns`` (ns since the Unix epoch), also the message's
         own timestamp field; log and publish times are the caller's choice.
     """
@@ -100,6 +147,22 @@ class VizMessage:
     schema: foxglove.Schema
     data: bytes
     stamp_ns: int
+
+    @property
+    def encoding(self) -> str:
+        """The message encoding (MCAP ``message_encoding``, WebSocket channel encoding)."""
+        return message_encoding(self.schema.name)
+
+
+def viz_schema(name: str) -> foxglove.Schema:
+    """The schema of a name in VIZ_TOPICS (a fresh, mutable object each call)."""
+    if name in JSON_SCHEMAS:
+        return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(JSON_SCHEMAS[name]).encode())
+    return getattr(fm, name.removeprefix("foxglove.")).get_schema()
+
+
+def message_encoding(schema_name: str) -> str:
+    return JSON_ENCODING if schema_name in JSON_SCHEMAS else MESSAGE_ENCODING
 
 
 def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) -> list[VizMessage]:
@@ -112,8 +175,8 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
 
     Returns
     -------
-    The messages, in a fixed order per kind; an empty list for ``status``, ``rf`` and
-    ``config`` frames.
+    The messages, in a fixed order per kind; an empty list for ``rf`` and ``config``
+    frames.
 
     Raises
     ------
@@ -129,8 +192,12 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
     if kind == "volume":
         if not (dynamic_range_db > 0 and math.isfinite(dynamic_range_db)):
             raise ValueError(f"viz: dynamic_range_db must be a positive number, got {dynamic_range_db!r}")
-        images = mip_images(_volume_db_source(frame), frame.header["mode"], dynamic_range_db)
-        return [_raw_image(topic, image, stamp_ns) for topic, image in images.items()]
+        volume, mode = _volume_db_source(frame), frame.header["mode"]
+        images = mip_images(volume, mode, dynamic_range_db)
+        out = [_raw_image(topic, image, stamp_ns) for topic, image in images.items()]
+        if mode == "bmode":
+            out.append(_voxel_grid(volume, frame.header, dynamic_range_db, stamp_ns))
+        return out
     if kind == "motion":
         return [_frame_transform(POSE, PROBE_FRAME, frame.header["matrix"], stamp_ns)]
     if kind == "truth":
@@ -144,7 +211,9 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
         points = _rows(frame, _LOC_COLUMNS)[:, _LOC_SHOWN]
         return [_point_cloud(LOC, points, ("x", "y", "z", "amplitude"), stamp_ns)]
     if kind == "event":
-        return [_log(frame.header, stamp_ns)]
+        return [_log(frame.header, stamp_ns), _event_json(frame.header, stamp_ns)]
+    if kind == "status":
+        return [_status_json(frame.header, stamp_ns)]
     raise ValueError(f"viz: unknown frame kind {kind!r}")
 
 
@@ -336,7 +405,65 @@ def _log(header: dict, stamp_ns: int) -> VizMessage:
     return _message(LOG, message, stamp_ns)
 
 
+def _voxel_grid(volume_db: np.ndarray, header: dict, dynamic_range_db: float, stamp_ns: int) -> VizMessage:
+    origin, spacing = _vector3(header, "origin_m"), _vector3(header, "spacing_m")
+    if min(spacing) <= 0:
+        raise ValueError(f"viz: 'spacing_m' must be positive, got {header['spacing_m']!r}")
+    nx, ny, nz = volume_db.shape
+    (intensity,) = _to_mono8({VOLUME: volume_db}, dynamic_range_db).values()
+    corner = [o - d / 2 for o, d in zip(origin, spacing)]  # the first voxel's lower-front-left corner
+    message = fm.VoxelGrid(
+        timestamp=_timestamp(stamp_ns),
+        frame_id=PROBE_FRAME,
+        pose=fm.Pose(position=fm.Vector3(x=corner[0], y=corner[1], z=corner[2]), orientation=_quaternion(0.0, 0.0, 0.0, 1.0)),
+        row_count=ny,
+        column_count=nx,
+        cell_size=fm.Vector3(x=spacing[0], y=spacing[1], z=spacing[2]),
+        slice_stride=nx * ny,
+        row_stride=nx,
+        cell_stride=1,
+        fields=[fm.PackedElementField(name="intensity", offset=0, type=fm.PackedElementFieldNumericType.Uint8)],
+        data=np.ascontiguousarray(intensity.transpose(2, 1, 0)).tobytes(),  # [nx, ny, nz] -> Z-Y-X
+    )
+    return _message(VOLUME, message, stamp_ns)
+
+
+def _vector3(header: dict, key: str) -> list[float]:
+    v = header.get(key)
+    if not (isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+        raise ValueError(f"viz: {key!r} must be 3 finite numbers, got {v!r}")
+    return [float(c) for c in v]
+
+
+def _json(name: str, body: dict, stamp_ns: int) -> VizMessage:
+    return VizMessage({"ulaop.Status": STATUS, "ulaop.Event": EVENTS}[name], viz_schema(name), json.dumps(body, separators=(",", ":"), allow_nan=False).encode(), stamp_ns)
+
+
+def _status_json(header: dict, stamp_ns: int) -> VizMessage:
+    body = {"stamp_ns": stamp_ns, "node": header["node"], "state": header["state"], "counters": header["counters"], "rates": header["rates"]}
+    for key in ("node", "state"):
+        if not isinstance(body[key], str):
+            raise ValueError(f"viz: status {key!r} must be a string, got {body[key]!r}")
+    for key in ("counters", "rates"):
+        table = body[key]
+        if not (isinstance(table, dict) and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in table.values())):
+            raise ValueError(f"viz: status {key!r} must be an object of finite numbers")
+    return _json("ulaop.Status", body, stamp_ns)
+
+
+def _event_json(header: dict, stamp_ns: int) -> VizMessage:
+    body = {"stamp_ns": stamp_ns, "level": header["level"], "code": header["code"], "message": header["message"]}
+    if not all(isinstance(v, str) for v in (body["code"], body["message"])):
+        raise ValueError("viz: event 'code' and 'message' must be strings")
+    if isinstance(header.get("node"), str):
+        body["node"] = header["node"]
+    details = {k: v for k, v in header.items() if k not in _EVENT_KEYS}
+    if details:
+        body["details"] = details
+    return _json("ulaop.Event", body, stamp_ns)
+
+
 def write_views(writer, f: Frame, log_time_ns: int) -> None:
     """Write a frame's ``/viz`` messages with ``writer`` (a :class:`recordings.mcap_io.FrameWriter`)."""
     for v in viz_messages(f):
-        writer.write_message(v.topic, v.schema.name, v.schema.encoding, v.schema.data, v.schema.encoding, v.data, log_time_ns, v.stamp_ns)
+        writer.write_message(v.topic, v.schema.name, v.schema.encoding, v.schema.data, v.encoding, v.data, log_time_ns, v.stamp_ns)

@@ -21,7 +21,7 @@ import pytest
 from mcap.reader import make_reader
 
 from recordings import topics
-from recordings.frame import encode, peek_header
+from recordings.frame import decode, encode, peek_header
 from recordings.mcap_io import (
     FrameWriter,
     RecordedFrame,
@@ -213,6 +213,32 @@ def test_chunk_compression_is_lz4_by_default_and_each_is_selectable(tmp_path, co
         chunks = make_reader(f).get_summary().chunk_indexes
     assert chunks and {c.compression for c in chunks} == {mcap_name}
     assert list(iter_frames(path)) == written
+
+
+def test_status_events_and_the_voxel_grid_open_in_the_mcap_library_with_their_schemas(tmp_path):
+    pytest.importorskip("foxglove")
+    from recordings.viz import write_views
+
+    common = {"session": SESSION, "seq": 0, "stamp_ns": T0_NS}
+    frames = [
+        encode({**common, "kind": "status", "node": "driver-A", "state": "running", "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}),
+        encode({**common, "kind": "event", "node": "driver-A", "level": "warning", "code": "block_corrupt", "message": "crc"}),
+        encode({**common, "kind": "volume", "volume": 0, "mode": "bmode", "origin_m": [0.0, 0.0, 0.01], "spacing_m": [1e-4] * 3, "n_tx": 9}, np.zeros((2, 3, 4), np.float32)),
+    ]
+    path = tmp_path / "s.mcap"
+    with FrameWriter(path) as w:
+        for data in frames:
+            write_views(w, decode(data), T0_NS)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        channels = {c.topic: (c.message_encoding, summary.schemas[c.schema_id]) for c in summary.channels.values()}
+        status = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=["/viz/status"])]
+    want = {"/viz/status": ("json", "ulaop.Status", "jsonschema"), "/viz/events": ("json", "ulaop.Event", "jsonschema"), "/viz/volume": ("protobuf", "foxglove.VoxelGrid", "protobuf")}
+    for topic, (encoding, name, schema_encoding) in want.items():
+        assert (channels[topic][0], channels[topic][1].name, channels[topic][1].encoding) == (encoding, name, schema_encoding)
+    assert json.loads(channels["/viz/status"][1].data)["title"] == "ulaop.Status"
+    assert status == [{"stamp_ns": T0_NS, "node": "driver-A", "state": "running", "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}]
 
 
 def test_a_viz_message_with_a_real_foxglove_schema_is_recorded(tmp_path):

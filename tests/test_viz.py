@@ -10,6 +10,7 @@ back into matrices with the textbook formula.
 from __future__ import annotations
 
 import ast
+import json
 import math
 import struct
 from pathlib import Path
@@ -217,7 +218,7 @@ def test_bright_voxel_is_white_at_its_depth_row_and_lateral_column_in_each_proje
     volume = rng.uniform(-100.0, -60.0, size=(nx, ny, nz)).astype(np.float32)
     volume[i, j, k] = 0.0  # 60 dB or more above everything else: the only non-zero pixel
     views = by_topic(viz_messages(volume_frame(volume, "bmode")))
-    assert set(views) == {"/viz/mip/xz", "/viz/mip/yz", "/viz/mip/xy"}
+    assert set(views) == {"/viz/mip/xz", "/viz/mip/yz", "/viz/mip/xy", "/viz/volume"}
 
     expected = {"/viz/mip/xz": ((nz, nx), (k, i)), "/viz/mip/yz": ((nz, ny), (k, j)), "/viz/mip/xy": ((ny, nx), (j, i))}
     for topic, (shape, pixel) in expected.items():
@@ -352,7 +353,7 @@ def test_a_volume_without_localizations_gives_an_empty_cloud():
 @pytest.mark.parametrize("level, log_level", [("info", "INFO"), ("warning", "WARNING"), ("error", "ERROR")])
 def test_event_level_maps_to_the_foxglove_log_level(level, log_level):
     msgs = viz_messages(frame("event", level=level, code="usb_stall", message="endpoint 0x81 stalled"))
-    assert [m.topic for m in msgs] == ["/viz/log"]
+    assert [m.topic for m in msgs] == ["/viz/log", "/viz/events"]
     assert msgs[0].schema.name == "foxglove.Log"
     log, enums = parse(msgs[0])
     assert log["level"] == enums[".foxglove.Log.Level"][log_level]
@@ -369,8 +370,7 @@ def test_event_from_a_node_is_logged_under_the_node_name():
 # --- kinds without a view, and the shape of every message ------------------------------
 
 
-def test_status_rf_and_config_frames_have_no_view():
-    status = frame("status", node="rec", state="running", counters={"frames": 1}, rates={"hz": 2.0})
+def test_rf_and_config_frames_have_no_view():
     rf = frame(
         "rf",
         np.zeros((1, 256, 4), np.int16),
@@ -384,7 +384,58 @@ def test_status_rf_and_config_frames_have_no_view():
         t0_s=0.0,
     )
     config = frame("config", config={"name": SESSION})
-    assert viz_messages(status) == [] and viz_messages(rf) == [] and viz_messages(config) == []
+    assert viz_messages(rf) == [] and viz_messages(config) == []
+
+
+# --- status and events as JSON, the B-mode volume as a voxel grid -----------------------
+
+
+def test_a_status_is_json_with_its_node_state_counters_and_rates():
+    counters, rates = {"frames": 12, "held_seq:ulaop/s1/rf/A": 11}, {"hz": 2.5}
+    (m,) = viz_messages(frame("status", node="recorder", state="running", counters=counters, rates=rates))
+    assert (m.topic, m.schema.name, m.schema.encoding, m.encoding) == ("/viz/status", "ulaop.Status", "jsonschema", "json")
+    body = json.loads(m.data)
+    assert body == {"stamp_ns": STAMP_NS, "node": "recorder", "state": "running", "counters": counters, "rates": rates}
+    schema = json.loads(m.schema.data)
+    assert set(schema["required"]) <= set(body) and schema["properties"]["counters"]["additionalProperties"] == {"type": "number"}
+
+
+def test_an_event_is_json_too_with_its_extra_keys_as_details():
+    f = frame("event", level="error", code="recording_failed", message="disk full", node="recorder", file="/x.mcap", frames=7)
+    log, events = viz_messages(f)
+    assert log.topic == "/viz/log" and (events.topic, events.schema.name, events.encoding) == ("/viz/events", "ulaop.Event", "json")
+    assert json.loads(events.data) == {"stamp_ns": STAMP_NS, "level": "error", "code": "recording_failed", "message": "disk full", "node": "recorder", "details": {"file": "/x.mcap", "frames": 7}}
+
+
+def test_a_status_whose_counters_are_not_numbers_makes_no_view():
+    with pytest.raises(ValueError, match="counters"):
+        viz_messages(frame("status", node="n", state="running", counters={"frames": "many"}, rates={}))
+
+
+def test_the_bmode_volume_is_a_voxel_grid_in_z_y_x_order_at_its_place_in_the_probe_frame():
+    nx, ny, nz = 3, 4, 5
+    volume = np.full((nx, ny, nz), -80.0, np.float32)  # 80 dB below the peak: 0 in the window
+    volume[2, 1, 3] = 0.0  # the peak: 255
+    origin, spacing = [-1e-3, -2e-3, 5e-3], [1e-4, 2e-4, 3e-4]
+    f = frame("volume", volume, volume=3, mode="bmode", origin_m=origin, spacing_m=spacing, n_tx=9)
+    (grid,) = [m for m in viz_messages(f) if m.topic == "/viz/volume"]
+    g, enums = parse(grid)
+    assert g["frame_id"] == "probe" and (g["column_count"], g["row_count"]) == (nx, ny)
+    assert (g["cell_stride"], g["row_stride"], g["slice_stride"]) == (1, nx, nx * ny)
+    corner = g["pose"]["position"]
+    np.testing.assert_allclose([corner["x"], corner["y"], corner["z"]], np.array(origin) - np.array(spacing) / 2, rtol=1e-12)
+    assert [g["cell_size"][k] for k in "xyz"] == pytest.approx(spacing)
+    (field,) = g["fields"]
+    assert field["name"] == "intensity" and field["type"] == enums[".foxglove.PackedElementField.NumericType"]["UINT8"]
+    data = np.frombuffer(g["data"], np.uint8)
+    assert data.size == nx * ny * nz
+    hot = np.flatnonzero(data)
+    assert hot.tolist() == [3 * nx * ny + 1 * nx + 2] and data[hot[0]] == 255  # z * slice + y * row + x
+
+
+def test_an_iq_volume_has_mips_but_no_voxel_grid():
+    topics_ = [m.topic for m in viz_messages(volume_frame(np.ones((2, 2, 2), np.complex64), "iq"))]
+    assert "/viz/volume" not in topics_ and len(topics_) == 3
 
 
 def test_every_message_is_on_a_declared_viz_topic_with_its_schema_and_the_frame_stamp():
@@ -394,6 +445,7 @@ def test_every_message_is_on_a_declared_viz_topic_with_its_schema_and_the_frame_
         frame("truth", np.zeros((1, 5), np.float32), volume=1, matrix=pose_matrix(np.eye(3), [0, 0, 0])),
         frame("loc", np.zeros((1, 7), np.float32), volume=1),
         frame("event", level="info", code="c", message="m"),
+        frame("status", node="n", state="running", counters={"a": 1}, rates={"b": 1.0}),
     ]
     seen = set()
     for f in frames:

@@ -18,6 +18,13 @@ File layout (C-order shapes as h5py shows them; ``F`` volumes exported, ``T`` tr
         sequence                   T x uff.wave, plane waves (see ustb_plane_wave_angles)
         sampling_frequency, initial_time, sound_speed, modulation_frequency (0: RF),
         PRF, pulse (center_frequency, phase), N_active_elements
+    /b_data_<mode>                 uff.beamformed_data per volume mode (bmode: dB,
+                                   real; iq: complex), written by pyuff-ustb
+        scan                       uff.scan: x, y, z [P] of every pixel in m (probe
+                                   frame); pixel p = (ix * ny + iy) * nz + iz
+        data                       [P, 1, 1, n] as pyuff-ustb reads it (pixel, channel,
+                                   wave, frame): one compounded volume per frame
+        probe, pulse, modulation_frequency (iq: the centre frequency), frame_rate
     /ulaop                         attrs: session, format
         config                     the session config JSON of a ``config`` frame (str)
         geometry/                  element_positions_m [E, 3], angles_rad [T, 2],
@@ -25,10 +32,8 @@ File layout (C-order shapes as h5py shows them; ``F`` volumes exported, ``T`` tr
         rf/volume                  int64 [F]: the volume number of each exported frame
         rf/trigger_ns              int64 [F, U, T]: master-clock trigger time of each
         rf/unit_clock_ns           transmit, per unit (attrs["units"]), in wave order
-        volume/<mode>/data         float32 [n, nx, ny, nz] (bmode, dB) or
-                                   [n, nx, ny, nz, 2] (iq: real, imaginary); attrs
-                                   origin_m, spacing_m, n_tx
-        volume/<mode>/volume       int64 [n]
+        volume/<mode>/volume       int64 [n]: the volume number of each frame of
+                                   /b_data_<mode>; attrs origin_m, spacing_m, n_tx
         motion/matrix              float64 [n, 4, 4]; motion/volume, stage, quality [n]
         loc/points                 float32 [N, 7]; loc/row_volume int64 [N]
         truth/matrix               float64 [n, 4, 4]; truth/volume [n]
@@ -45,8 +50,8 @@ of unit A before all of unit B holds all of A. Reading is another matter: pyuff-
 ``ChannelData.data`` loads the whole array; read one volume with h5py as
 ``f["channel_data/data"][k]`` (int16 [T, E, S]) instead.
 
-Complex volumes are stored as float32 with a trailing axis of 2: h5py reads of
-complex64 were erratic on these machines, the float pair reads steadily (FACTS.md).
+Complex volumes are stored as UFF does, a real and an imaginary float32 dataset (h5py
+reads of complex64 were erratic on these machines, FACTS.md).
 """
 
 from __future__ import annotations
@@ -254,7 +259,7 @@ def export_uff(
             for topic, buf in frames:
                 rf.add(topic, buf)
             exported, incomplete = rf.finish()
-            counts, ignored = _write_extras(hf.require_group(ULAOP), extra)
+            counts, ignored = _write_extras(hf, extra, geometry)
         os.replace(partial, out_path)
     except BaseException:
         partial.unlink(missing_ok=True)
@@ -418,11 +423,7 @@ def _origin() -> uff.Point:
     return uff.Point(distance=0.0, azimuth=0.0, elevation=0.0)
 
 
-def _write_ustb_channel_data(hf: h5py.File, geo: ArrayGeometry) -> dict:
-    """Everything of /channel_data but ``data``, by pyuff-ustb's own writer.
-
-    Returns the attributes pyuff-ustb gives the ``data`` dataset.
-    """
+def _ustb_probe(geo: ArrayGeometry) -> uff.Probe:
     n = geo.n_elements
     pos = geo.element_positions_m
     # Generic uff.probe, not uff.matrix_array: USTB's matrix_array recomputes its
@@ -431,7 +432,16 @@ def _write_ustb_channel_data(hf: h5py.File, geo: ArrayGeometry) -> dict:
     # Elements face +z (theta = phi = 0) and are square.
     width = np.full(n, float(geo.element_width_m))
     geometry = np.stack([pos[:, 0], pos[:, 1], pos[:, 2], np.zeros(n), np.zeros(n), width, width])
-    probe = uff.Probe(geometry=geometry, origin=_origin())
+    return uff.Probe(geometry=geometry, origin=_origin())
+
+
+def _write_ustb_channel_data(hf: h5py.File, geo: ArrayGeometry) -> dict:
+    """Everything of /channel_data but ``data``, by pyuff-ustb's own writer.
+
+    Returns the attributes pyuff-ustb gives the ``data`` dataset.
+    """
+    n = geo.n_elements
+    probe = _ustb_probe(geo)
     waves = []
     for ax, ay in geo.angles_rad:
         azimuth, elevation = ustb_plane_wave_angles(float(ax), float(ay))
@@ -545,11 +555,13 @@ def _table(fr: codec.Frame, n_cols: int, topic: str) -> np.ndarray:
     return fr.payload
 
 
-def _write_extras(root: h5py.Group, extra: Iterable[tuple[str, bytes]]) -> tuple[dict[str, int], int]:
+def _write_extras(hf: h5py.File, extra: Iterable[tuple[str, bytes]], geometry: ArrayGeometry | None = None) -> tuple[dict[str, int], int]:
+    root = hf.require_group(ULAOP)
     counts: dict[str, int] = {}
     ignored = 0
     rows: dict[tuple, _Rows] = {}
     grids: dict[str, tuple] = {}
+    beamformed: dict[str, _BeamformedWriter] = {}
 
     def sink(path: str, name: str, dtype, unit, **attrs) -> _Rows:
         key = (path, name)
@@ -561,7 +573,7 @@ def _write_extras(root: h5py.Group, extra: Iterable[tuple[str, bytes]]) -> tuple
         fr = _decode(topic, buf)
         kind, h = fr.kind, fr.header
         if kind == "volume":
-            _append_volume(fr, topic, sink, grids)
+            _append_volume(fr, topic, sink, grids, beamformed, hf, geometry)
         elif kind == "motion":
             volume = _count_key(h, "volume", topic)
             quality = h["quality"]
@@ -595,7 +607,7 @@ def _write_extras(root: h5py.Group, extra: Iterable[tuple[str, bytes]]) -> tuple
     return counts, ignored
 
 
-def _append_volume(fr: codec.Frame, topic: str, sink, grids: dict) -> None:
+def _append_volume(fr: codec.Frame, topic: str, sink, grids: dict, beamformed: dict, hf: h5py.File, geometry: ArrayGeometry | None) -> None:
     h = fr.header
     mode, volume = h["mode"], _count_key(h, "volume", topic)
     if not isinstance(mode, str) or not _MODE_NAME.match(mode):
@@ -614,14 +626,57 @@ def _append_volume(fr: codec.Frame, topic: str, sink, grids: dict) -> None:
     grid = (data.shape, data.dtype, tuple(origin), tuple(spacing), h["n_tx"])
     if grids.setdefault(mode, grid) != grid:
         raise ValueError(f"{topic}: volume {volume} of mode {mode!r} is on another grid than the first (one per mode)")
-    complex_ = data.dtype == np.complex64
-    values = data.view(np.float32).reshape(*data.shape, 2) if complex_ else data
-    attrs = {
-        "origin_m": origin,
-        "spacing_m": spacing,
-        "n_tx": h["n_tx"],
-        "axes": _units_attr(("volume", "x", "y", "z", "re_im") if complex_ else ("volume", "x", "y", "z")),
-    }
-    unit = "1" if complex_ else ("dB" if mode == "bmode" else "1")
-    sink(f"volume/{mode}", "data", np.float32, unit, **attrs).append(values[None], topic)
-    sink(f"volume/{mode}", "volume", np.int64, "1").append([volume], topic)
+    if mode not in beamformed:
+        beamformed[mode] = _BeamformedWriter(hf, mode, data.shape, data.dtype, origin, spacing, geometry)
+    beamformed[mode].append(data)
+    attrs = {"origin_m": origin, "spacing_m": spacing, "n_tx": h["n_tx"], "description": f"volume number of each frame of /{beamformed_data_name(mode)}/data"}
+    sink(f"volume/{mode}", "volume", np.int64, "1", **attrs).append([volume], topic)
+
+
+def beamformed_data_name(mode: str) -> str:
+    """Where the volumes of ``mode`` lie in an export (a top-level uff.beamformed_data)."""
+    return f"b_data_{mode}"
+
+
+class _BeamformedWriter:
+    """The volumes of one mode as a USTB ``uff.beamformed_data`` with its ``uff.scan``,
+    by pyuff-ustb's writer, then grown by one frame per volume (as the channel data)."""
+
+    def __init__(self, hf: h5py.File, mode: str, shape: tuple[int, int, int], dtype, origin: np.ndarray, spacing: np.ndarray, geo: ArrayGeometry | None):
+        axes = [o + d * np.arange(n) for o, d, n in zip(origin, spacing, shape)]
+        x, y, z = (a.reshape(-1) for a in np.meshgrid(*axes, indexing="ij"))  # pixel (ix * ny + iy) * nz + iz
+        complex_ = np.dtype(dtype) == np.complex64
+        fields = {}
+        if geo is not None:
+            fields = {
+                "probe": _ustb_probe(geo),
+                "pulse": uff.Pulse(center_frequency=float(geo.center_frequency_hz), phase=0.0),
+                # IQ is demodulated at the centre frequency; B-mode is an envelope in dB.
+                "modulation_frequency": float(geo.center_frequency_hz) if complex_ else 0.0,
+                "frame_rate": float(geo.prf_hz) / geo.n_tx,
+            }
+        n_pixels = x.size
+        placeholder = np.zeros((n_pixels, 1, 1, 0), np.complex64 if complex_ else np.float32)
+        name = beamformed_data_name(mode)
+        b_data = uff.BeamformedData(scan=uff.Scan(x=x, y=y, z=z), data=placeholder, name=f"ulaop-stream {mode} volumes", **fields)
+        uff.write_object(hf, b_data, name, ignore_missing_compulsory_fields=True)  # the pulse's bandwidth, as for the channel data
+        # pyuff-ustb keeps numpy's order: data [pixel, channel, wave, frame], a volume per frame
+        group = hf[name]
+        parts = [group["data"]["real"], group["data"]["imag"]] if complex_ else [group["data"]]
+        self._parts = []
+        for ds in parts:
+            where, attrs = ds.name, dict(ds.attrs)
+            del hf[where]
+            grown = hf.create_dataset(where, shape=(n_pixels, 1, 1, 0), maxshape=(n_pixels, 1, 1, None), dtype=np.float32, chunks=(n_pixels, 1, 1, 1))
+            for key, value in attrs.items():
+                grown.attrs[key] = value
+            self._parts.append(grown)
+        self._complex, self._frames = complex_, 0
+
+    def append(self, volume: np.ndarray) -> None:
+        flat = volume.reshape(-1)
+        values = (flat.real, flat.imag) if self._complex else (flat,)
+        for ds, v in zip(self._parts, values):
+            ds.resize(self._frames + 1, axis=3)
+            ds[:, 0, 0, self._frames] = v
+        self._frames += 1

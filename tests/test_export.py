@@ -295,19 +295,26 @@ def test_extra_frames_are_plain_datasets_with_units(tmp_path):
     assert summary.extra_frames == {"config": 1, "volume": 3, "motion": 2, "loc": 3, "truth": 1}
     assert summary.extra_ignored == 1
 
+    # the volumes as USTB beamformed data, read back by pyuff-ustb: its scan is every
+    # voxel's position from origin_m and spacing_m, its frames the volumes in order
+    nx, ny, nz = bmode.shape
+    axes = [np.asarray(grid["origin_m"])[i] + np.asarray(grid["spacing_m"])[i] * np.arange(n) for i, n in enumerate((nx, ny, nz))]
+    voxel = (2, 1, 3)  # ix, iy, iz
+    for mode, volumes in (("iq", iq), ("bmode", [bmode])):
+        b_data = uff.Uff(str(path)).read(f"b_data_{mode}")
+        data = np.asarray(b_data.data)
+        assert data.shape == (nx * ny * nz, 1, 1, len(volumes))
+        for k, want in enumerate(volumes):
+            np.testing.assert_array_equal(data[:, 0, 0, k].reshape(nx, ny, nz), want)
+        xyz = np.asarray(b_data.scan.xyz)
+        p = (voxel[0] * ny + voxel[1]) * nz + voxel[2]
+        np.testing.assert_allclose(xyz[p], [axes[0][voxel[0]], axes[1][voxel[1]], axes[2][voxel[2]]], rtol=1e-12)
+        assert np.iscomplexobj(data) == (mode == "iq")
+        assert float(b_data.modulation_frequency) == (geo.center_frequency_hz if mode == "iq" else 0.0)
     with h5py.File(path, "r") as f:
-        v = f["ulaop/volume/iq/data"]
-        assert v.dtype == np.float32 and v.shape == (2, 4, 3, 5, 2)
-        for k in range(2):
-            np.testing.assert_array_equal(v[k, ..., 0], iq[k].real)
-            np.testing.assert_array_equal(v[k, ..., 1], iq[k].imag)
-        np.testing.assert_array_equal(v.attrs["origin_m"], grid["origin_m"])
-        np.testing.assert_array_equal(v.attrs["spacing_m"], grid["spacing_m"])
-        assert v.attrs["unit"] == "1"
         assert f["ulaop/volume/iq/volume"][:].tolist() == [0, 1]
-        b = f["ulaop/volume/bmode/data"]
-        np.testing.assert_array_equal(b[0], bmode)
-        assert b.attrs["unit"] == "dB"
+        np.testing.assert_array_equal(f["ulaop/volume/iq/volume"].attrs["origin_m"], grid["origin_m"])
+        np.testing.assert_array_equal(f["ulaop/volume/bmode/volume"].attrs["spacing_m"], grid["spacing_m"])
 
         m = f["ulaop/motion"]
         np.testing.assert_array_equal(m["matrix"][:], np.stack(poses))

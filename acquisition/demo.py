@@ -20,7 +20,7 @@ from acquisition.offline import process_recording
 from acquisition.progress import Progress
 from acquisition.report import write_report
 from acquisition.simulation import render
-from recordings import frame, topics
+from recordings import frame, tables, topics
 from recordings.mcap_io import inspect, iter_frames
 
 
@@ -120,7 +120,7 @@ def _plots(cfg: SessionConfig, rendered, report: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5))
     rows = np.asarray(rendered.truth_rows)
     for vid, colour in ((1, "tab:red"), (2, "tab:blue")):
-        sel = rows[:, 4] == vid
+        sel = rows[:, tables.TRUTH_VESSEL] == vid
         axes[0].scatter(rows[sel, 0] * 1e3, rows[sel, 2] * 1e3, s=1, c=colour)
         axes[1].scatter(rows[sel, 0] * 1e3, rows[sel, 1] * 1e3, s=1, c=colour)
     axes[0].set(xlabel="x [mm]", ylabel="z [mm]", title="bubble truth (x-z)")

@@ -15,7 +15,7 @@ import numpy as np
 
 from acquisition.config import SessionConfig
 from drivers.unit.interface import Block
-from recordings import frame, topics
+from recordings import frame, tables, topics
 
 
 class Sequencer:
@@ -69,7 +69,7 @@ def rf_frame(common: dict, block: Block) -> bytes:
 
 def truth_frame(common: dict, volume: int, pose: np.ndarray, rows: np.ndarray) -> bytes:
     header = {**common, "volume": volume, "matrix": np.asarray(pose, np.float64).tolist()}
-    return frame.encode(header, np.ascontiguousarray(rows, np.float32).reshape(-1, 5))
+    return frame.encode(header, np.ascontiguousarray(rows, np.float32).reshape(-1, len(tables.TRUTH_COLUMNS)))
 
 
 def volume_frame(common: dict, volume: int, mode: str, grid, n_tx: int, data: np.ndarray) -> bytes:
@@ -82,7 +82,7 @@ def motion_frame(common: dict, volume: int, matrix: np.ndarray, stage: str, qual
 
 
 def loc_frame(common: dict, volume: int, rows: np.ndarray) -> bytes:
-    return frame.encode({**common, "volume": volume}, np.ascontiguousarray(rows, np.float32).reshape(-1, 7))
+    return frame.encode({**common, "volume": volume}, np.ascontiguousarray(rows, np.float32).reshape(-1, len(tables.LOC_COLUMNS)))
 
 
 Encoder = Callable[[dict], bytes]  # the common header in, the frame out

@@ -24,6 +24,7 @@ from acquisition.config import SessionConfig, processing_box
 from processing import clutter, localization, motion
 from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from processing.transforms import apply_pose, invert_pose
+from recordings import tables
 
 MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too few volumes to tell tissue from flow)
 
@@ -132,5 +133,7 @@ class Pipeline:
             else:  # found in the reference frame (rigid): back to the probe frame, then through both stages
                 probe_frame = apply_pose(invert_pose(r.matrix), found[:, :3])
                 ref = motion.map_to_reference(probe_frame, r.matrix, r.ffd)
-            out.append((r.volume, np.concatenate([probe_frame, ref, found[:, 3:4]], axis=1).astype(np.float32)))
+            rows = np.empty((len(found), len(tables.LOC_COLUMNS)), np.float32)
+            rows[:, tables.LOC_PROBE], rows[:, tables.LOC_REF], rows[:, tables.LOC_AMPLITUDE] = probe_frame, ref, found[:, 3]
+            out.append((r.volume, rows))
         return out, info

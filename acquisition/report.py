@@ -21,7 +21,7 @@ from acquisition.pipeline import processing_grid
 from acquisition.recorded import recorded_config
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 from processing import superres
-from recordings import frame, topics
+from recordings import frame, tables, topics
 from recordings.mcap_io import iter_frames
 
 VESSEL_NAMES = {VESSEL_Y: "Y vessel", VESSEL_S: "S vessel"}
@@ -64,12 +64,12 @@ def read_results(path: Path, session: str) -> Recorded:
         f = frame.decode(m.data)
         v = int(f.header["volume"])
         if m.topic == topics.loc(session):
-            out.loc[v] = np.asarray(f.payload, np.float32).reshape(-1, 7)
+            out.loc[v] = np.asarray(f.payload, np.float32).reshape(-1, len(tables.LOC_COLUMNS))
         elif m.topic == topics.motion(session):
             out.motion[v] = np.asarray(f.header["matrix"], np.float64)
         else:
             out.truth_pose[v] = np.asarray(f.header["matrix"], np.float64)
-            out.truth[v] = np.asarray(f.payload, np.float32).reshape(-1, 5)
+            out.truth[v] = np.asarray(f.payload, np.float32).reshape(-1, len(tables.TRUTH_COLUMNS))
     return out
 
 
@@ -95,10 +95,10 @@ def error_table(rec: Recorded, gate_m: float, vessel: int | None) -> ErrorTable:
         truth = rec.truth.get(v)
         if truth is None:
             continue
-        ei, ti, d = pair(loc[:, 3:6].astype(np.float64), truth[:, :3].astype(np.float64), gate_m)
+        ei, ti, d = pair(loc[:, tables.LOC_REF].astype(np.float64), truth[:, tables.TRUTH_REF].astype(np.float64), gate_m)
         n_loc += len(loc)
         hit_loc += len(ei)
-        in_vessel = np.ones(len(truth), bool) if vessel is None else truth[:, 4] == vessel
+        in_vessel = np.ones(len(truth), bool) if vessel is None else truth[:, tables.TRUTH_VESSEL] == vessel
         n_true += int(in_vessel.sum())
         sel = in_vessel[ti]
         hit_true += int(sel.sum())
@@ -121,7 +121,7 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
     out.mkdir(parents=True, exist_ok=True)
     gate = cfg.sequence.wavelength_m / 2
     grid = processing_grid(cfg)
-    points = np.concatenate([loc[:, 3:6] for loc in rec.loc.values()] + [np.zeros((0, 3))]).astype(np.float64)
+    points = np.concatenate([loc[:, tables.LOC_REF] for loc in rec.loc.values()] + [np.zeros((0, 3))]).astype(np.float64)
 
     # super-resolved volume of the corrected localizations
     sr_grid = superres.fine_grid(grid, cfg.processing.sr_voxel_m)

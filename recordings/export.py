@@ -69,6 +69,7 @@ import numpy as np
 import pyuff_ustb as uff
 
 from recordings import frame as codec
+from recordings import tables
 from recordings.frame import FrameError
 
 CHANNEL_DATA = "channel_data"  # USTB's customary location of the channel data object
@@ -76,10 +77,6 @@ ULAOP = "ulaop"
 FORMAT = "ulaop-uff/1"
 
 _MODE_NAME = re.compile(r"^[A-Za-z0-9_]+$")  # a volume mode becomes a group name
-_LOC_COLUMNS = ("x_probe", "y_probe", "z_probe", "x_ref", "y_ref", "z_ref", "amplitude")
-_LOC_UNITS = ("m", "m", "m", "m", "m", "m", "1")
-_TRUTH_COLUMNS = ("x_ref", "y_ref", "z_ref", "bubble_id", "vessel_id")
-_TRUTH_UNITS = ("m", "m", "m", "1", "1")
 _POSE_CONVENTION = "p_ref = M @ [x, y, z, 1], M row-major, translation in m (SPEC section 1)"
 
 
@@ -586,16 +583,16 @@ def _write_extras(hf: h5py.File, extra: Iterable[tuple[str, bytes]], geometry: A
             sink("motion", "quality", np.float64, "1").append([quality], topic)
         elif kind == "loc":
             volume = _count_key(h, "volume", topic)
-            table = _table(fr, 7, topic)
-            sink("loc", "points", np.float32, _LOC_UNITS, columns=_units_attr(_LOC_COLUMNS)).append(table, topic)
+            table = _table(fr, len(tables.LOC_COLUMNS), topic)
+            sink("loc", "points", np.float32, tables.LOC_UNITS, columns=_units_attr(tables.LOC_COLUMNS)).append(table, topic)
             sink("loc", "row_volume", np.int64, "1").append(np.full(len(table), volume), topic)
         elif kind == "truth":
             volume = _count_key(h, "volume", topic)
-            table = _table(fr, 5, topic)
+            table = _table(fr, len(tables.TRUTH_COLUMNS), topic)
             matrix = _matrix(h, topic)[None]
             sink("truth", "matrix", np.float64, "m", convention=_POSE_CONVENTION).append(matrix, topic)
             sink("truth", "volume", np.int64, "1").append([volume], topic)
-            sink("truth", "points", np.float32, _TRUTH_UNITS, columns=_units_attr(_TRUTH_COLUMNS)).append(table, topic)
+            sink("truth", "points", np.float32, tables.TRUTH_UNITS, columns=_units_attr(tables.TRUTH_COLUMNS)).append(table, topic)
             sink("truth", "row_volume", np.int64, "1").append(np.full(len(table), volume), topic)
         elif kind == "config":
             if "config" not in root:  # a replayed session may repeat it; the first is kept

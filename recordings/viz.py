@@ -54,6 +54,7 @@ import foxglove
 import foxglove.messages as fm
 import numpy as np
 
+from recordings import tables
 from recordings.frame import Frame
 from recordings.topics import VIZ_PREFIX
 
@@ -120,11 +121,6 @@ REFERENCE_FRAME = "reference"
 _LOG_LEVELS = {"info": fm.LogLevel.Info, "warning": fm.LogLevel.Warning, "error": fm.LogLevel.Error}
 _SILENT_KINDS = frozenset({"rf", "config"})
 _EVENT_KEYS = frozenset({"kind", "session", "seq", "stamp_ns", "run", "level", "code", "message", "node"})
-
-# Loc columns (SPEC section 4): x, y, z probe frame, x, y, z reference frame, amplitude.
-_LOC_COLUMNS = 7
-_LOC_SHOWN = slice(3, 7)  # reference-frame x, y, z and amplitude: the 16-byte point
-_TRUTH_COLUMNS = 5  # x, y, z reference frame, bubble id, vessel id
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,14 +197,15 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
     if kind == "motion":
         return [_frame_transform(POSE, PROBE_FRAME, frame.header["matrix"], stamp_ns)]
     if kind == "truth":
-        bubbles = _rows(frame, _TRUTH_COLUMNS)
-        fields = ("x", "y", "z", "bubble_id", "vessel_id")
+        bubbles = _rows(frame, len(tables.TRUTH_COLUMNS))
+        fields = ("x", "y", "z", "bubble_id", "vessel_id")  # the truth columns, as Foxglove names a point's
         return [
             _frame_transform(POSE_TRUTH, PROBE_TRUTH_FRAME, frame.header["matrix"], stamp_ns),
             _point_cloud(TRUTH_BUBBLES, bubbles, fields, stamp_ns),
         ]
     if kind == "loc":
-        points = _rows(frame, _LOC_COLUMNS)[:, _LOC_SHOWN]
+        rows = _rows(frame, len(tables.LOC_COLUMNS))
+        points = np.concatenate([rows[:, tables.LOC_REF], rows[:, tables.LOC_AMPLITUDE : tables.LOC_AMPLITUDE + 1]], axis=1)  # the 16-byte point
         return [_point_cloud(LOC, points, ("x", "y", "z", "amplitude"), stamp_ns)]
     if kind == "event":
         return [_log(frame.header, stamp_ns), _event_json(frame.header, stamp_ns)]

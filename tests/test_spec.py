@@ -18,7 +18,7 @@ import pytest
 
 from acquisition.cli import build_parser
 from acquisition.control import COMMANDS
-from recordings import frame, topics
+from recordings import frame, tables, topics
 from recordings.viz import VIZ_TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -201,6 +201,13 @@ def _frame_error_reasons() -> set[str]:
         for node in ast.walk(tree)
         if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "FrameError" and len(node.args) == 2 and isinstance(node.args[1], ast.Constant)
     }
+
+
+def test_spec_states_the_table_layouts(spec):
+    body = _body(spec, "4")
+    for kind, columns in (("loc", tables.LOC_COLUMNS), ("truth", tables.TRUTH_COLUMNS)):
+        line = next(line for line in body.splitlines() if line.startswith(f"| `{kind}` |"))
+        assert f"float32 `[N, {len(columns)}]`" in line, line
 
 
 def test_spec_lists_every_rejection_reason(spec):

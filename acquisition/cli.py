@@ -32,6 +32,7 @@ from acquisition.config import (
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.network import NetworkError
 from drivers.unit.interface import UnitError
+from drivers.unit.settings import Backend
 from recordings.frame import FrameError
 from recordings.mcap_io import RecordingError
 from recordings.storage import DiskSpaceError, check_fits, free_bytes
@@ -67,7 +68,7 @@ def cmd_validate(args) -> int:
         f"  link mode                 {mode} ({'requested' if link.mode == mode else 'auto'}): stream needs {_si(fig['rate_per_unit_bytes_s'], 'B/s')} per unit of the link's {_si(link.bandwidth_bytes_s, 'B/s')}; burst needs {_si(per_unit, 'B')} per unit of its {_si(link.memory_bytes, 'B')} memory"
     )
     for u in cfg.units:
-        where = f", serial {u.serial}" + (" (virtual device)" if u.virtual_device else "") if u.backend == "usb" else ""
+        where = f", serial {u.serial}" + (" (virtual device)" if u.virtual_device else "") if u.backend == Backend.USB else ""
         print(f"  unit {u.name}                    {u.role}, backend {u.backend}{where}, {len(u.elements)} channels")
     expected = expected_recording_bytes(cfg)
     print(

@@ -14,6 +14,7 @@ import re
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -21,15 +22,55 @@ from typing import Any
 import numpy as np
 
 from drivers.unit import safety
-from drivers.unit.settings import CHANNELS_PER_UNIT, MASTER_CLOCK_HZ, MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.unit.settings import (
+    CHANNELS_PER_UNIT,
+    MASTER_CLOCK_HZ,
+    Backend,
+    BubbleModel,
+    FaultSettings,
+    LinkMode,
+    LinkSettings,
+    Pacing,
+    ProbeMotion,
+    ProbeSettings,
+    Role,
+    Scene,
+    SequenceSettings,
+    SimSettings,
+    UnitSettings,
+)
 from processing import acoustics, probe
+from processing.backends import ComputeBackend
 
-SCENES = ("points", "wire", "speckle", "paper")
 UNIT_NAMES = ("A", "B")
 N_ELEMENTS = 512
 SESSION_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # it becomes a zenoh key segment
-COMPRESSIONS = ("lz4", "zstd", "none")
-MOTION_MODES = ("affine", "two-stage", "none")  # the motion frame's stage (SPEC section 4)
+
+
+class Compression(StrEnum):  # of the recording's chunks of small messages
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+    NONE = "none"
+
+
+class MotionCorrection(StrEnum):  # also the motion frame's stage (SPEC section 4)
+    AFFINE = "affine"  # stage 1: rigid, 6 DOF
+    TWO_STAGE = "two-stage"  # + a B-spline free-form deformation
+    NONE = "none"
+
+
+class Clutter(StrEnum):
+    SVD = "svd"  # singular-value cut-offs
+    ROBUST = "robust"  # still-tissue background, for slow flow
+
+
+class Layout(StrEnum):  # of the sparse array's elements
+    SPIRAL = "spiral"
+    ELEMENTS = "elements"  # listed in the config
+
+
+COMPRESSIONS = tuple(Compression)
+MOTION_MODES = tuple(MotionCorrection)
 TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "link", "faults")
 
 
@@ -54,15 +95,15 @@ class ProcessingSettings:
     localization and super-resolution (issue 5)."""
 
     enabled: bool = True
-    backend: str = "auto"  # beamforming: "auto" | "cpu" | "cuda"
+    backend: ComputeBackend = ComputeBackend.AUTO  # beamforming
     roi_x_m: tuple[float, float] | None = None  # None: the imaged box of [receive]
     roi_y_m: tuple[float, float] | None = None
     roi_z_m: tuple[float, float] | None = None
     voxel_m: tuple[float, float, float] = (1.5e-4, 1.5e-4, 1.0e-4)
     f_number: float = 1.0
-    motion: str = "affine"  # stage 1 only (rigid, 6 DOF), "two-stage" (+ B-spline FFD) or "none"
+    motion: MotionCorrection = MotionCorrection.AFFINE
     ffd_every: int = 10  # stage 2 on every n-th processed volume (the others reuse the last)
-    clutter: str = "svd"  # "svd" (cut-offs below) or "robust" (still-tissue background, for slow flow)
+    clutter: Clutter = Clutter.SVD
     svd_ensemble: int = 64  # volumes per clutter-filter block
     svd_cutoff: tuple[int, int] | None = None  # (first kept, first dropped) singular vector; None: automatic
     sr_voxel_m: float = 2.0e-5
@@ -286,11 +327,15 @@ def _boolean(v) -> bool:
 
 
 def _choice(*options):
+    """A string among ``options``; given one StrEnum class, its members (and the member is returned)."""
+    enum = options[0] if len(options) == 1 and isinstance(options[0], type) and issubclass(options[0], StrEnum) else None
+    names = tuple(options[0]) if enum else options
+
     def parse(v):
         v = _string(v)
-        if v not in options:
-            raise ValueError(f"{v!r} is not one of {', '.join(options)}")
-        return v
+        if v not in names:
+            raise ValueError(f"{v!r} is not one of {', '.join(names)}")
+        return enum(v) if enum else v
 
     return parse
 
@@ -385,7 +430,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     pitch = t.get("pitch_m", _number, 3.0e-4, lambda v: 0 < v < 0.01)
     grid = t.get("grid", _list_of(_integer, 2), (32, 32), lambda g: g[0] > 0 and g[1] > 0)
     f0 = t.get("center_frequency_hz", _number, 3.7e6, lambda v: 1e5 <= v <= 1e8)
-    layout = t.get("layout", _choice("spiral", "elements"), "elements" if "elements" in t.data else "spiral")
+    layout = t.get("layout", _choice(Layout), Layout.ELEMENTS if "elements" in t.data else Layout.SPIRAL)
     if layout == "spiral" and "elements" in t.data:
         raise t.error("elements", 'given together with layout = "spiral": choose one (layout = "elements" to use the list)')
     if layout == "elements":
@@ -438,13 +483,13 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         if uname not in units_raw:
             raise ConfigError(f"units.{uname}", "missing: a session has two units, A and B", source)
         t = _Table(units_raw[uname], f"units.{uname}", source)
-        role = t.get("role", _choice("master", "slave"))
-        backend = t.get("backend", _choice("sim", "usb"), "sim")
+        role = t.get("role", _choice(Role))
+        backend = t.get("backend", _choice(Backend), Backend.SIM)
         serial = t.get("serial", _string, None)
-        if backend == "usb" and serial is None:
+        if backend == Backend.USB and serial is None:
             raise t.error("serial", 'required for backend = "usb" (the unit is found by its serial number)')
         virtual = t.get("virtual_device", _boolean, False)
-        if virtual and backend != "usb":
+        if virtual and backend != Backend.USB:
             raise t.error("virtual_device", 'applies to backend = "usb" only (it stands in for the hardware at the USB boundary)')
         if "elements" in t.data:
             unit_elements = t.get("elements", _list_of(_integer))
@@ -466,16 +511,16 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     t = root.table("sim")
     d = SimSettings()  # the defaults live in the dataclass
     sim = SimSettings(
-        scene=t.get("scene", _choice(*SCENES), d.scene),
+        scene=t.get("scene", _choice(Scene), d.scene),
         points_m=t.get("points_m", _list_of(_list_of(_number, 3)), d.points_m),
-        motion=t.get("motion", _choice("none", "handheld"), d.motion),
+        motion=t.get("motion", _choice(ProbeMotion), d.motion),
         motion_peak_m=t.get("motion_peak_m", _number, d.motion_peak_m, lambda v: 0 <= v < 0.01),
         snr_db=t.get("snr_db", _number, d.snr_db, lambda v: -20 <= v <= 90, why="int16 holds about 90 dB"),
         seed=t.get("seed", _integer, d.seed),
-        bubble_model=t.get("bubble_model", _choice("marmottant", "linear"), d.bubble_model),
+        bubble_model=t.get("bubble_model", _choice(BubbleModel), d.bubble_model),
         bubble_gain_db=t.get("bubble_gain_db", _number, d.bubble_gain_db, lambda v: -40 <= v <= 60),
         speckle_density_per_mm3=t.get("speckle_density_per_mm3", _number, d.speckle_density_per_mm3, lambda v: 0 <= v <= 100),
-        pacing=t.get("pacing", _choice("realtime", "fast"), d.pacing),
+        pacing=t.get("pacing", _choice(Pacing), d.pacing),
         cache_dir=t.get("cache_dir", _string, d.cache_dir),
         loop_volumes=t.get("loop_volumes", _integer, d.loop_volumes, lambda v: v >= 0),
     )
@@ -487,15 +532,15 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     increasing = lambda b: b[0] < b[1]  # noqa: E731
     processing = ProcessingSettings(
         enabled=t.get("enabled", _boolean, d.enabled),
-        backend=t.get("backend", _choice("auto", "cpu", "cuda"), d.backend),
+        backend=t.get("backend", _choice(ComputeBackend), d.backend),
         roi_x_m=t.get("roi_x_m", bounds, None, increasing),
         roi_y_m=t.get("roi_y_m", bounds, None, increasing),
         roi_z_m=t.get("roi_z_m", bounds, None, lambda b: 0 < b[0] < b[1]),
         voxel_m=t.get("voxel_m", _list_of(_number, 3), d.voxel_m, lambda v: all(1e-6 <= x <= 1e-2 for x in v)),
         f_number=t.get("f_number", _number, d.f_number, lambda v: 0 < v <= 10),
-        motion=t.get("motion", _choice(*MOTION_MODES), d.motion),
+        motion=t.get("motion", _choice(MotionCorrection), d.motion),
         ffd_every=t.get("ffd_every", _integer, d.ffd_every, lambda v: v >= 1),
-        clutter=t.get("clutter", _choice("svd", "robust"), d.clutter),
+        clutter=t.get("clutter", _choice(Clutter), d.clutter),
         svd_ensemble=t.get("svd_ensemble", _integer, d.svd_ensemble, lambda v: 8 <= v <= 1024),
         svd_cutoff=t.get("svd_cutoff", _svd_cutoff, None),
         sr_voxel_m=t.get("sr_voxel_m", _number, d.sr_voxel_m, lambda v: 1e-6 <= v <= 1e-3),
@@ -508,7 +553,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     t = root.table("recording")
     d = RecordingSettings()
     recording = RecordingSettings(
-        compression=t.get("compression", _choice(*COMPRESSIONS), d.compression),
+        compression=t.get("compression", _choice(Compression), d.compression),
         flush_interval_s=t.get("flush_interval_s", _number, d.flush_interval_s, lambda v: 0.05 <= v <= 3600),
     )
     t.finish()
@@ -516,7 +561,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     t = root.table("link")
     d = LinkSettings()
     link = LinkSettings(
-        mode=t.get("mode", _choice("auto", *MODES), d.mode),
+        mode=t.get("mode", _choice(LinkMode), d.mode),
         bandwidth_bytes_s=t.get("bandwidth_bytes_s", _number, d.bandwidth_bytes_s, lambda v: v > 0),
         memory_bytes=t.get("memory_bytes", _number, d.memory_bytes, lambda v: v > 0),
     )
@@ -623,7 +668,7 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
             fail(f"units.{u.name}.elements", problem)
     roles = [u.role for u in units]
     if roles.count("master") != 1:
-        fail("units.B.role" if roles[0] == "master" else "units.A.role", f"exactly one unit must be the master, got roles {roles}")
+        fail("units.B.role" if roles[0] == Role.MASTER else "units.A.role", f"exactly one unit must be the master, got roles {roles}")
     for u in units:
         if u.is_master and (u.clock_offset_ns or u.clock_drift_ppm):
             fail(f"units.{u.name}.clock_offset_ns", "the master's clock is the reference: offset and drift apply to the slave")

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from acquisition.node import Node
 from acquisition.sync import TriggerCount
 from drivers.unit.interface import Block, UnitDriver, UnitError
-from drivers.unit.settings import SequenceSettings, UnitSettings
+from drivers.unit.settings import LinkMode, SequenceSettings, UnitSettings
 from recordings import topics
 
 MAX_COMMAND_BYTES = 1024
@@ -138,9 +138,9 @@ class DriverControl:
             c["misaligned_blocks"] += 1
         if new:
             c["missed_triggers"] += new
-            then = "waiting to be re-armed" if self.mode == "stream" else "every later volume of the burst is misaligned"
+            then = "waiting to be re-armed" if self.mode == LinkMode.STREAM else "every later volume of the burst is misaligned"
             self.node.event("warning", "missed_trigger", f"unit {self.unit.name}: volume {block.volume}: its transmits fired {behind} event(s) after the master's (it missed {new} trigger(s)); {then}")
-            if self.mode == "stream":
+            if self.mode == LinkMode.STREAM:
                 self._await_rearm_until = time.monotonic() + REARM_WAIT_S
 
     # ---------------------------------------------------------------- commands

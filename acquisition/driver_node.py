@@ -24,6 +24,7 @@ from acquisition.control import DriverControl
 from acquisition.network import open_session
 from acquisition.node import Node, query_config
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
+from drivers.unit.settings import Backend
 from recordings import frame, topics
 
 SLAVE_ARM_TIMEOUT_S = 30.0  # how long a master waits for its slave before giving up
@@ -50,7 +51,7 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
     device that this process plugs into its own virtual bus; the simulated units share
     their trigger line through ``sync_path`` across the driver processes."""
     unit = cfg.unit(unit_name)
-    if unit.backend == "usb" and not unit.virtual_device:
+    if unit.backend == Backend.USB and not unit.virtual_device:
         from drivers.usb_link.backend import UsbUnit
 
         return UsbUnit(unit.name, unit.serial), None
@@ -59,7 +60,7 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
 
     rendered = render(cfg)
     hardware = simulated_hardware((unit,), rendered, cfg.sequence.prf_hz, cfg.sim.pacing, cfg.faults, sync_path, cfg.link.memory_bytes)[unit_name]
-    if unit.backend == "sim":
+    if unit.backend == Backend.SIM:
         return SimulatedUnit(hardware), rendered
     from drivers.usb_link.backend import UsbUnit
     from drivers.usb_link.virtual import VirtualBus

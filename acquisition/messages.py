@@ -13,7 +13,7 @@ from functools import partial
 
 import numpy as np
 
-from acquisition.config import SessionConfig
+from acquisition.config import MotionCorrection, SessionConfig
 from drivers.unit.interface import Block
 from recordings import frame, tables, topics
 
@@ -95,7 +95,7 @@ def volume_result_frames(session: str, volume: int, result, grid, n_tx: int, wit
     reprocessing write these same frames; each gives the header (and so the seq)."""
     modes = (("bmode", result.bmode),) + ((("iq", result.iq),) if with_iq else ())
     out = [(topics.volume(session, mode), "volume", partial(volume_frame, volume=volume, mode=mode, grid=grid, n_tx=n_tx, data=data)) for mode, data in modes]
-    if result.stage != "none":
+    if result.stage != MotionCorrection.NONE:
         out.append((topics.motion(session), "motion", partial(motion_frame, volume=volume, matrix=result.matrix, stage=result.stage, quality=result.quality)))
     return out
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquisition.config import SessionConfig, processing_box
+from acquisition.config import Clutter, MotionCorrection, SessionConfig, processing_box
 from processing import clutter, localization, motion
 from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from processing.transforms import apply_pose, invert_pose
@@ -91,17 +91,17 @@ class Pipeline:
         iq = self.beamform(halves)
         bmode = bmode_db(iq)
         p = self.cfg.processing
-        if p.motion == "none":
-            result, filter_input = VolumeResult(index, iq, bmode, np.eye(4), 1.0, "none", None), iq
+        if p.motion == MotionCorrection.NONE:
+            result, filter_input = VolumeResult(index, iq, bmode, np.eye(4), 1.0, MotionCorrection.NONE, None), iq
         else:
             if self.tracker is None:
                 self.tracker = motion.MotionTracker(bmode, self.grid)
-            refine = p.motion == "two-stage" and self._processed % p.ffd_every == 0
+            refine = p.motion == MotionCorrection.TWO_STAGE and self._processed % p.ffd_every == 0
             est = self.tracker.update(bmode, refine=refine)
             if est.ffd is not None:
                 self._ffd = est.ffd  # the volumes in between reuse the last deformation
             filter_input = motion.warp_to_reference(iq, self.grid, est.matrix, self.wavenumber_rad_m)
-            result = VolumeResult(index, iq, bmode, est.matrix, float(est.quality), p.motion, self._ffd if p.motion == "two-stage" else None)
+            result = VolumeResult(index, iq, bmode, est.matrix, float(est.quality), p.motion, self._ffd if p.motion == MotionCorrection.TWO_STAGE else None)
         self._processed += 1
         self._ensemble.append(_Member(index, filter_input, result.matrix, result.stage, result.ffd))
         return result
@@ -119,7 +119,7 @@ class Pipeline:
             return [], {"dropped_volumes": len(block)}
         seq, p = self.cfg.sequence, self.cfg.processing
         stack = np.stack([m.iq for m in block])
-        if p.clutter == "robust":
+        if p.clutter == Clutter.ROBUST:
             filtered_volumes, info = clutter.robust_clutter_filter(stack), {"clutter": "robust"}
         else:
             f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
@@ -128,7 +128,7 @@ class Pipeline:
         out = []
         for r, vol in zip(block, filtered_volumes):
             found = localization.localize_bubbles(vol, self.grid, seq.center_frequency_hz, seq.pulse_cycles, seq.sound_speed_m_s, **geometry)
-            if r.stage == "none":
+            if r.stage == MotionCorrection.NONE:
                 probe_frame = ref = found[:, :3]
             else:  # found in the reference frame (rigid): back to the probe frame, then through both stages
                 probe_frame = apply_pose(invert_pose(r.matrix), found[:, :3])

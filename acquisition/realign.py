@@ -27,6 +27,7 @@ import threading
 from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.control import CommandError, encode_command, parse_reply
 from acquisition.node import Node
+from drivers.unit.settings import LinkMode
 from recordings import frame, topics
 
 CONTROL_TIMEOUT_S = 5.0  # a driver answers between two reads: well within this
@@ -43,7 +44,7 @@ class Realigner:
         self.realigned: list[list[int]] = []  # the volumes each realignment cost
         self._pending: queue.Queue[str | None] = queue.Queue()
         self._sub = self._thread = None
-        if self.slaves and acquisition_mode(dataclasses.replace(cfg, volumes=volumes)) == "stream":
+        if self.slaves and acquisition_mode(dataclasses.replace(cfg, volumes=volumes)) == LinkMode.STREAM:
             self._sub = node.z.declare_subscriber(topics.event(node.session_name), self._on_event)
             self._thread = threading.Thread(target=self._work, name="realign", daemon=True)
             self._thread.start()

@@ -26,40 +26,16 @@ the GPU when CuPy finds one. Both compute the same sums in float32.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache
 
 import numba as nb
 import numpy as np
 from scipy.signal import resample_poly
 
+from processing.backends import ComputeBackend, resolve_backend
 from processing.fastmath import cis_turns
 
 DEFAULT_F_NUMBER = 1.0
 DEFAULT_DECIMATION = 4  # IQ at fs/4: 3.9 MHz holds the 3-cycle pulse's envelope (sigma_f 0.33 MHz) with margin
-
-
-BACKENDS = ("auto", "cpu", "cuda")
-
-
-@cache
-def cuda_available() -> bool:
-    """Whether the ``cuda`` backend can run here (CuPy installed and a device present)."""
-    try:
-        from processing import beamform_cuda
-    except ImportError:
-        return False
-    return beamform_cuda.available()
-
-
-def resolve_backend(backend: str) -> str:
-    """``"cpu"`` or ``"cuda"`` for a requested backend; ValueError when it cannot run."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
-    if backend == "auto":
-        return "cuda" if cuda_available() else "cpu"
-    if backend == "cuda" and not cuda_available():
-        raise ValueError("backend: 'cuda' needs CuPy (pip install '.[gpu]') and an NVIDIA GPU; none found")
-    return backend
 
 
 @dataclass(frozen=True)
@@ -98,7 +74,7 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
     (complex64 [..., ceil(n_samples / decimation)], IQ rate in Hz); with the ``cuda``
     backend the IQ stays on the device (a CuPy array) for :func:`das_beamform`.
     """
-    if resolve_backend(backend) == "cuda":
+    if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
         return beamform_cuda.rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, decimation), fs_hz / decimation
@@ -204,7 +180,7 @@ def das_beamform(
     xs, ys, zs = (np.ascontiguousarray(a, np.float64) for a in grid.axes())
     if zs.min() <= 0:
         raise ValueError("grid: every voxel must lie below the array (z > 0)")
-    if resolve_backend(backend) == "cuda":
+    if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
         return beamform_cuda.das(iq, element_pos_m, directions, xs, ys, zs, t0_s, fs_iq_hz, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number))

@@ -9,7 +9,8 @@ import pytest
 from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
-from processing.beamform import VolumeGrid, cuda_available, das_beamform, resolve_backend, rf_to_iq
+from processing.backends import cuda_available, resolve_backend
+from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0

@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from drivers.sim import bubble, echoes, motion, scenes
-from drivers.unit.settings import ProbeSettings, SequenceSettings, SimSettings, UnitSettings
+from drivers.unit.settings import BubbleModel, ProbeMotion, ProbeSettings, Scene, SequenceSettings, SimSettings, UnitSettings
 from processing import acoustics
 from processing.transforms import apply_pose, invert_pose
 
@@ -55,7 +55,7 @@ class SessionPhysics:
     @cached_property
     def poses(self) -> np.ndarray:
         """True probe pose of every volume, [volumes, 4, 4] (SPEC section 1)."""
-        if self.sim.motion == "none":
+        if self.sim.motion == ProbeMotion.NONE:
             return motion.static_poses(self.volumes)
         times = self.volume_time_s(np.arange(self.volumes))
         return motion.handheld_poses(times, self.field_centre_m, self.sim.motion_peak_m, self.sim.seed)
@@ -65,9 +65,9 @@ class SessionPhysics:
     def static_scatterers(self) -> scenes.Scatterers:
         sim, wl = self.sim, self.sequence.wavelength_m
         parts = []
-        if sim.scene == "points":
+        if sim.scene == Scene.POINTS:
             parts.append(scenes.points(sim.points_m))
-        if sim.scene == "wire":
+        if sim.scene == Scene.WIRE:
             depth = self.depth_m[0] + WIRE_DEPTH_FRACTION * (self.depth_m[1] - self.depth_m[0])
             parts.append(scenes.wire(depth, self.half_width_m, wl))
         if sim.scene in ("speckle", "paper"):
@@ -76,7 +76,7 @@ class SessionPhysics:
 
     @property
     def vessels(self) -> tuple[scenes.Vessel, ...]:
-        return (scenes.y_vessel(), scenes.s_vessel()) if self.sim.scene == "paper" else ()
+        return (scenes.y_vessel(), scenes.s_vessel()) if self.sim.scene == Scene.PAPER else ()
 
     def bubbles(self, volume: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bubbles of a volume: reference-frame positions [n, 3], ids [n], vessel ids [n]."""
@@ -117,7 +117,7 @@ class SessionPhysics:
         f0, cycles = seq.center_frequency_hz, seq.pulse_cycles
         sigma = acoustics.pulse_sigma_s(f0, cycles)
         t = np.arange(-6 * sigma, 6 * sigma + BUBBLE_RING_S, 1.0 / BUBBLE_SOLVE_RATE_HZ)
-        if self.sim.bubble_model == "linear":
+        if self.sim.bubble_model == BubbleModel.LINEAR:
             rf = acoustics.two_way_pulse(t, f0, cycles)
         else:
             pressure = seq.voltage_v * self.probe.tx_sensitivity_pa_per_v

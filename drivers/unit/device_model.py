@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.unit import safety
 from drivers.unit.interface import Block, DeviceLost, UnitFault, UnitState, UnitStateError, UnitStatus, crc32
-from drivers.unit.settings import MODES, FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.settings import MODES, FaultSettings, LinkMode, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.unit.trigger import TriggerLine
 
 S = UnitState
@@ -131,7 +131,7 @@ class SimulatedHardware:
         if mode not in MODES:
             raise UnitStateError(f"unit {self.name}: unknown acquisition mode {mode!r}")
         session_bytes = volumes * sequence.bytes_per_volume
-        if mode == "burst" and session_bytes > self.memory_bytes:
+        if mode == LinkMode.BURST and session_bytes > self.memory_bytes:
             raise UnitStateError(f"unit {self.name}: burst of {session_bytes / 1e9:.3g} GB does not fit its {self.memory_bytes / 1e9:.3g} GB memory")
         shape = self.rendered.rf[self.name].shape
         if shape[1:] != (sequence.n_tx, 256, sequence.n_samples):
@@ -227,7 +227,7 @@ class SimulatedHardware:
         deadline = time.monotonic() + timeout_s
         if not self.link_up():
             raise LinkDown(f"unit {self.name}: link down", self._link_down_until)
-        if self.mode == "burst" and not self.trigger.wait_finished(timeout_s, self.unit.is_master):
+        if self.mode == LinkMode.BURST and not self.trigger.wait_finished(timeout_s, self.unit.is_master):
             return None  # a burst is downloaded once the whole session is in memory
         while not self._ready:
             if self._next_volume >= self.volumes:

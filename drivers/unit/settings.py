@@ -7,6 +7,7 @@ driver layer ever sees; nothing here parses files.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -14,6 +15,46 @@ from processing import acoustics, probe
 
 MASTER_CLOCK_HZ = 78.125e6  # ULA-OP 256 sampling clock; receive rates are this / integer
 CHANNELS_PER_UNIT = 256
+
+
+# The choices of the unit and simulator settings. StrEnum members are their strings (in
+# comparisons, JSON and the config), so a typo in a name fails at import, not silently.
+class Role(StrEnum):
+    MASTER = "master"  # generates the trigger
+    SLAVE = "slave"  # fires on the master's trigger
+
+
+class Backend(StrEnum):
+    SIM = "sim"  # the simulated device, in-process
+    USB = "usb"  # a unit over USB (or a virtual device behind pyusb)
+
+
+class LinkMode(StrEnum):
+    AUTO = "auto"
+    STREAM = "stream"  # live over the link
+    BURST = "burst"  # into the unit's memory, downloaded after
+
+
+class Pacing(StrEnum):
+    REALTIME = "realtime"  # triggers at the PRF
+    FAST = "fast"  # as fast as the host takes the data
+
+
+class Scene(StrEnum):
+    POINTS = "points"
+    WIRE = "wire"
+    SPECKLE = "speckle"
+    PAPER = "paper"
+
+
+class ProbeMotion(StrEnum):
+    NONE = "none"
+    HANDHELD = "handheld"
+
+
+class BubbleModel(StrEnum):
+    MARMOTTANT = "marmottant"
+    LINEAR = "linear"
 
 
 @dataclass(frozen=True)
@@ -85,8 +126,8 @@ class SequenceSettings:
 @dataclass(frozen=True)
 class UnitSettings:
     name: str  # "A" or "B"
-    role: str  # "master" | "slave"
-    backend: str  # "sim" | "usb"
+    role: Role
+    backend: Backend
     elements: tuple[int, ...]  # 256 grid indices: channel c drives elements[c]
     serial: str | None = None
     clock_offset_ns: float = 0.0  # this unit's clock minus the master's at the session start
@@ -95,12 +136,12 @@ class UnitSettings:
 
     @property
     def is_master(self) -> bool:
-        return self.role == "master"
+        return self.role == Role.MASTER
 
     @property
     def simulated(self) -> bool:
         """Its channel data come from the simulator (backend "sim", or a virtual USB device)."""
-        return self.backend == "sim" or self.virtual_device
+        return self.backend == Backend.SIM or self.virtual_device
 
     def clock_ns(self, master_ns: int, epoch_ns: int) -> int:
         """This unit's clock reading when the master's reads ``master_ns``."""
@@ -110,16 +151,16 @@ class UnitSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    scene: str = "points"  # "points" | "wire" | "speckle" | "paper"
+    scene: Scene = Scene.POINTS
     points_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.02),)
-    motion: str = "none"  # "none" | "handheld"
+    motion: ProbeMotion = ProbeMotion.NONE
     motion_peak_m: float = 384e-6  # peak displacement of the field centre over 1 s
     snr_db: float = 40.0  # peak channel amplitude of volume 0 over the noise RMS
     seed: int = 1
-    bubble_model: str = "marmottant"  # "marmottant" | "linear"
+    bubble_model: BubbleModel = BubbleModel.MARMOTTANT
     bubble_gain_db: float = 20.0  # bubble echo peak over a unit tissue scatterer's
     speckle_density_per_mm3: float = 6.0
-    pacing: str = "realtime"  # "realtime" (triggers at the PRF) | "fast"
+    pacing: Pacing = Pacing.REALTIME
     loop_volumes: int = 0  # > 0: render only this many volumes and play them in a loop (long soak sessions)
     cache_dir: str | None = None  # default: $ULAOP_CACHE or ~/.cache/ulaop-stream
 
@@ -142,7 +183,7 @@ class FaultSettings:
     drift_ppm: dict = field(default_factory=dict)  # extra clock drift per unit
 
 
-MODES = ("stream", "burst")
+MODES = (LinkMode.STREAM, LinkMode.BURST)  # what a unit runs in (auto chooses one)
 
 
 @dataclass(frozen=True)
@@ -150,11 +191,11 @@ class LinkSettings:
     """How channel data leave a unit: ``stream`` (live over the link, which must carry the
     unit's data rate) or ``burst`` (the session into on-board memory, downloaded after)."""
 
-    mode: str = "auto"  # "auto" | "stream" | "burst"
+    mode: LinkMode = LinkMode.AUTO
     bandwidth_bytes_s: float = 4.0e8  # sustained bulk-IN rate per unit (USB 3.0 in practice)
     memory_bytes: float = 8.0e10  # a ULA-OP 256's on-board acquisition memory
 
-    def choose(self, rate_bytes_s: float, session_bytes: float) -> str:
+    def choose(self, rate_bytes_s: float, session_bytes: float) -> LinkMode:
         """The mode for a unit producing ``rate_bytes_s`` and ``session_bytes`` in all
         (``auto``: stream if the link carries it, else burst). ValueError, with the
         numbers, if the requested mode (or, for auto, neither) fits."""
@@ -162,12 +203,12 @@ class LinkSettings:
         burst_fits = session_bytes <= self.memory_bytes
         stream_why = f"stream needs {rate_bytes_s / 1e9:.3g} GB/s per unit, the link carries {self.bandwidth_bytes_s / 1e9:.3g} GB/s"
         burst_why = f"burst needs {session_bytes / 1e9:.3g} GB per unit, the unit holds {self.memory_bytes / 1e9:.3g} GB"
-        if self.mode == "stream" and not stream_fits:
+        if self.mode == LinkMode.STREAM and not stream_fits:
             raise ValueError(stream_why)
-        if self.mode == "burst" and not burst_fits:
+        if self.mode == LinkMode.BURST and not burst_fits:
             raise ValueError(burst_why)
-        if self.mode == "auto":
+        if self.mode == LinkMode.AUTO:
             if not (stream_fits or burst_fits):
                 raise ValueError(f"fits neither mode: {stream_why}; {burst_why}")
-            return "stream" if stream_fits else "burst"
+            return LinkMode.STREAM if stream_fits else LinkMode.BURST
         return self.mode

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.unit.settings import Pacing
+
 # int64 fields of the shared state; epoch 0 = not started; hold 0 = not holding, else the
 # event count it holds at + 1; then up to MAX_HOLDS (boundary event, cumulative pause ns)
 _EPOCH, _LIMIT, _ARMED, _HOLD, _ASKED_MASTER, _ASKED_SLAVE, _N_PAUSES = range(7)
@@ -116,7 +118,7 @@ class TriggerLine:
         at = int(self._state[_HOLD]) - 1
         n = int(self._state[_N_PAUSES])
         pause = self._pause_for(at)
-        if self.pacing == "realtime":
+        if self.pacing == Pacing.REALTIME:
             pause += max(0, time.time_ns() - self._nominal_ns(at) - pause)
         self._state[_PAUSES + 2 * n : _PAUSES + 2 * n + 2] = (at, pause)
         self._state[_N_PAUSES] = n + 1  # publishes the entry
@@ -165,7 +167,7 @@ class TriggerLine:
     def _due(self) -> int:
         """How many triggers are due, ignoring the hold and the limit: by the clock in
         real-time pacing, by what the units asked for in fast pacing."""
-        if self.pacing == "fast":
+        if self.pacing == Pacing.FAST:
             return int(max(self._state[_ASKED_MASTER], self._state[_ASKED_SLAVE]))
         n = int(self._state[_N_PAUSES])
         pause = int(self._state[_PAUSES + 2 * n - 1]) if n else 0
@@ -189,7 +191,7 @@ class TriggerLine:
         In fast pacing, asking is what fires them (``by_master``: which unit asks)."""
         deadline = time.monotonic() + timeout_s
         while True:
-            if self.pacing == "fast" and self._state[_EPOCH]:
+            if self.pacing == Pacing.FAST and self._state[_EPOCH]:
                 self._ask(min(n, int(self._state[_LIMIT])), by_master)
             if self.fired() >= n:
                 return True
@@ -199,7 +201,7 @@ class TriggerLine:
             if remaining <= 0:
                 return False
             hold = self.holding_at
-            if self.epoch_ns is None or self.pacing == "fast" or (hold is not None and hold < n):
+            if self.epoch_ns is None or self.pacing == Pacing.FAST or (hold is not None and hold < n):
                 time.sleep(min(remaining, _POLL_S))
             else:
                 due = (self.trigger_ns(n - 1) - time.time_ns()) / 1e9

@@ -42,6 +42,9 @@ from recordings import frame, topics
 from recordings.storage import check_fits
 
 STARTUP_TIMEOUT_S = 60.0
+# The processing node and the view are best effort: they skip volumes, the recording must
+# not wait for them. On a host with few cores they run this much nicer than the rest.
+CONSUMER_NICE = 10
 STARTUP_MARGIN_S = 20.0  # a consumer may wait STARTUP_TIMEOUT_S for the recorder's link, then starts: wait that much longer for it
 DRAIN_TIMEOUT_S = 60.0  # after the drivers finish, how long the recorder may take to catch up
 PROCESSING_FINISH_S = 600.0  # for the processing node's queued volumes and last ensemble
@@ -174,9 +177,9 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
             # status); the drivers once they are all up, the processing node subscribed.
             children.spawn("recorder", common + rec_args + endpoints)
             if view_port is not None:
-                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port), "--recorder-wait", str(STARTUP_TIMEOUT_S)] + endpoints)
+                children.spawn("view", common + ["view", "--session", cfg.name, "--port", str(view_port), "--recorder-wait", str(STARTUP_TIMEOUT_S), "--nice", str(CONSUMER_NICE)] + endpoints)
             if cfg.processing.enabled:
-                children.spawn("processing", common + ["process", "--config", str(config_path), "--recorder-wait", str(STARTUP_TIMEOUT_S)] + endpoints)
+                children.spawn("processing", common + ["process", "--config", str(config_path), "--recorder-wait", str(STARTUP_TIMEOUT_S), "--nice", str(CONSUMER_NICE)] + endpoints)
             failure = _wait_for(lambda: "recorder" in watch.alive, STARTUP_TIMEOUT_S, procs, "the recorder")
             if failure is None and view_port is not None:
                 failure = _wait_for(lambda: "view" in watch.alive, STARTUP_TIMEOUT_S + STARTUP_MARGIN_S, procs, "the live view")

@@ -8,6 +8,7 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import socket
 import sys
@@ -31,6 +32,7 @@ from acquisition.config import (
 )
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.network import NetworkError
+from acquisition.priority import lower_node
 from drivers.unit.interface import UnitError
 from drivers.unit.settings import Backend
 from recordings.frame import FrameError
@@ -38,6 +40,7 @@ from recordings.mcap_io import RecordingError
 from recordings.storage import DiskSpaceError, check_fits, free_bytes
 
 BAD_INPUT, RUNTIME_FAILURE, INTERRUPTED = 2, 1, 130  # 130: 128 + SIGINT, as a shell reports Ctrl-C
+BROKEN_PIPE = 141  # 128 + SIGPIPE
 
 
 CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
@@ -169,6 +172,7 @@ def cmd_acquire(args) -> int:
 def cmd_view(args) -> int:
     from acquisition.view_node import run_view
 
+    lower_node(args.nice)
     return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id, args.recorder_wait)
 
 
@@ -239,6 +243,7 @@ def cmd_process(args) -> int:
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
     cfg = load_config(args.config) if args.config else None
     run = args.run_id
+    lower_node(args.nice)
     stop = _until_signalled()
     with open_session(args.listen, args.connect, _security(args, cfg)) as z:
         if cfg is None:
@@ -289,6 +294,16 @@ def _endpoints(p: argparse.ArgumentParser, run: bool = True) -> None:
 def _recorder_wait(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--recorder-wait", type=float, default=5.0, metavar="S", help="wait this long for a recorder before the first status, so that it is recorded (default 5 s; acquire, which starts one, gives 60)"
+    )
+
+
+def _niceness(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="lower this node's CPU priority by N (acquire gives 10: where the cores are few, the drivers and the recorder get them first and this node skips volumes)",
     )
 
 
@@ -380,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, default=8765, help="0 picks a free port")
     _endpoints(s)
     _recorder_wait(s)
+    _niceness(s)
     s.set_defaults(run=cmd_view)
 
     s = verb("replay", "republish a recording on its zenoh keys")
@@ -400,6 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="live: " + CONFIG_HELP)
     _endpoints(s)
     _recorder_wait(s)
+    _niceness(s)
     s.set_defaults(run=cmd_process)
 
     s = verb("report", "figures and the localization-error table of a processed recording")
@@ -457,6 +474,9 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as exc:  # noqa: BLE001 - every failure becomes one line and an exit code
         if isinstance(exc, SystemExit):
             raise
+        if isinstance(exc, BrokenPipeError):  # `ulaop configs | head`: the reader left, as a shell tool goes quietly
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python's own flush at exit must not raise again
+            return BROKEN_PIPE
         code, message = _outcome(exc, args.verb)
         if args.debug:
             traceback.print_exception(exc)

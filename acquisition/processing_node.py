@@ -30,6 +30,7 @@ from acquisition.config import SessionConfig, acquisition_mode, derived_figures
 from acquisition.network import received_bytes
 from acquisition.node import HELD_SEQ, Node, query_config
 from acquisition.pipeline import Pipeline
+from acquisition.priority import lower_this_thread
 from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
 from recordings import frame, topics
 
@@ -189,6 +190,7 @@ class ProcessingNode:
 
     # ---------------------------------------------------------------- worker
     def _work(self) -> None:
+        lower_this_thread()  # and numba's workers it starts: the receiving thread comes first
         while True:
             with self._cv:
                 while not self._queue and not self._stopping:

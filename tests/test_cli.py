@@ -4,7 +4,10 @@ configs by name, ``--debug`` on either side of the verb, exit codes."""
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 from importlib.metadata import version
+from pathlib import Path
 
 import pytest
 
@@ -67,3 +70,10 @@ def test_ctrl_c_in_any_verb_exits_130(monkeypatch, capsys):
     monkeypatch.setattr(cli, "cmd_configs", interrupted)
     assert cli.main(["configs"]) == 130
     assert capsys.readouterr().err.strip() == "error: interrupted"
+
+
+def test_a_reader_that_leaves_early_ends_the_verb_quietly_with_141():
+    p = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "validate", "paper"], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # as `| head` does once it has its lines
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 141 and err == b""

@@ -128,8 +128,8 @@ class SharedMemory:
 def received_bytes(payload: zenoh.ZBytes) -> bytes:
     """A received payload as bytes, in one copy. A shared-memory payload is copied out with
     ``bytes(ZShm)``, a single memcpy: ``ZBytes.to_bytes`` zero-fills its new buffer before
-    copying into it, a second pass over 3.5 MB of channel data (measured: 0.44 against
-    0.56 ms per rf frame)."""
+    copying into it, a second pass over 3.5 MB of channel data (docs/benchmarks.md,
+    issue 12)."""
     shm = payload.as_shm()
     return bytes(shm) if shm is not None else payload.to_bytes()
 

@@ -350,6 +350,6 @@ def encode(header: dict, payload: np.ndarray | None = None, payload_crc: int | N
     crc = _crc32(data) if payload_crc is None else payload_crc
     head = _FIXED.pack(MAGIC, VERSION, 0, len(raw), crc, len(data))
     padding = bytes(_padded(FIXED_SIZE + len(raw)) - FIXED_SIZE - len(raw))
-    # b"".join copies each part once into the result; measured faster than filling a
-    # preallocated bytearray (which zero-fills first): 3.5 MB int16 in ~0.09 vs ~0.14 ms.
+    # b"".join copies each part once into the result; a preallocated bytearray would
+    # zero-fill first, a second pass.
     return b"".join((head, raw, padding, data))

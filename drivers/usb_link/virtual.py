@@ -187,7 +187,7 @@ class VirtualBus(usb.backend.IBackend):
             bDescriptorType=usb.util.DESC_TYPE_CONFIG,
             wTotalLength=9 + 9 + 7,
             bNumInterfaces=1,
-            bConfigurationValue=1,
+            bConfigurationValue=proto.CONFIGURATION,
             iConfiguration=0,
             bmAttributes=0xC0,
             bMaxPower=0,

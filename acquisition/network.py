@@ -50,6 +50,11 @@ def _config(listen: list[str], connect: list[str], security: NetworkSettings | N
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps("peer"))
     c.insert_json5("scouting/multicast/enabled", "false")
+    # Of two peers that learn of each other by gossip only one (the greater zid) connects:
+    # when both do at once, zenoh (1.10, with user/password authentication) may refuse
+    # both links and never retry, leaving two nodes of one session deaf to each other
+    # (eclipse-zenoh/zenoh#2577; seen here as a processing node without one unit's data).
+    c.insert_json5("scouting/gossip/autoconnect_strategy", '{ peer: { to_router: "always", to_peer: "greater-zid" } }')
     c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")  # see SharedMemory
     c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))

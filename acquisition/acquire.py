@@ -20,6 +20,7 @@ refuses to start while nodes of the same session name are alive on the network.
 
 from __future__ import annotations
 
+import logging
 import signal
 import subprocess
 import sys
@@ -40,6 +41,8 @@ from acquisition.progress import Progress
 from acquisition.realign import Realigner
 from recordings import frame, topics
 from recordings.storage import check_fits
+
+log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 60.0
 # The processing node and the view are best effort: they skip volumes, the recording must
@@ -115,6 +118,8 @@ class _Children:
         relay.start()
         self._relays.append(relay)
         self.procs[name] = p
+        log.info("started %s (pid %d)", name, p.pid)
+        log.debug("%s: %s", name, " ".join(args))
         return p
 
     def kill_all(self) -> None:
@@ -137,8 +142,11 @@ def _endpoint_args(listen, connect) -> list[str]:
     return [a for e in listen for a in ("--listen", e)] + [a for e in connect for a in ("--connect", e)]
 
 
-def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int | None, listen=(), connect=(), debug: bool = False, view_port: int | None = None, run: str | None = None) -> int:
-    """Run the session; returns 0, or raises RunFailure (exit 1) naming what failed."""
+def run_acquire(
+    config_path: Path, cfg: SessionConfig, out: Path, volumes: int | None, listen=(), connect=(), node_flags: list[str] | tuple[str, ...] = (), view_port: int | None = None, run: str | None = None
+) -> int:
+    """Run the session; returns 0, or raises RunFailure (exit 1) naming what failed.
+    ``node_flags`` go to every node it starts (``--debug``, ``--log-level``)."""
     volumes = volumes or cfg.volumes
     if volumes > cfg.volumes:
         raise UsageError(f"--volumes {volumes}: the session {config_path} has only {cfg.volumes}")
@@ -161,7 +169,7 @@ def run_acquire(config_path: Path, cfg: SessionConfig, out: Path, volumes: int |
         subs = _watch(z, cfg.name, watch)
         # The children join through this process's endpoints (or the loopback hub).
         endpoints = _endpoint_args((), [*reachable(listen), *connect])
-        common = ["--debug"] if debug else []
+        common = list(node_flags)
         endpoints += ["--network", str(config_path), "--run", run]  # the session's credentials and TLS, and its run, for every node
         children = _Children()
         procs = children.procs
@@ -388,6 +396,7 @@ def _stop_drivers(procs: dict) -> None:
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within 10 s of its SIGINT: killed", name)
                 p.kill()
 
 

@@ -2,12 +2,15 @@
 
 Exit codes: 0 success, 2 bad input (usage, config, unreadable or corrupt file), 1 failure
 at run time. Errors are one line on stderr starting ``error:``; ``--debug`` adds the
-traceback.
+traceback. ``--log-level`` shows the nodes' diagnostics (Python ``logging`` on stderr,
+below the user-facing lines, which do not change); ``RUST_LOG`` turns on zenoh's own log,
+which zenoh writes to stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import socket
@@ -166,7 +169,7 @@ def cmd_acquire(args) -> int:
         raise UsageError(f"{out}: exists; choose another --out")
     if args.network:
         raise UsageError("acquire: the session config's [network] table is its network (its nodes get --network CONFIG)")
-    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, args.debug, args.view, args.run_id)
+    return run_acquire(Path(args.config), cfg, out, args.volumes, args.listen, args.connect, _diagnostic_flags(args), args.view, args.run_id)
 
 
 def cmd_view(args) -> int:
@@ -332,6 +335,22 @@ def cmd_configs(args) -> int:
     return 0
 
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def _set_up_logging(level: str) -> None:
+    logging.basicConfig(level=level.upper(), stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+
+        zenoh.try_init_log_from_env()
+
+
+def _diagnostic_flags(args: argparse.Namespace) -> list[str]:
+    """The flags that acquire hands on to the nodes it starts."""
+    return (["--debug"] if args.debug else []) + ["--log-level", args.log_level]
+
+
 CONFIG_HELP = "a session config (TOML file), or the name of a shipped one (ulaop configs lists them)"
 RECORDING_HELP = "an MCAP recording of a session"
 
@@ -340,8 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ulaop", description="Acquisition and streaming for two synchronized ULA-OP 256 units.")
     p.add_argument("--version", action="version", version=f"ulaop {_version()}")
     p.add_argument("--debug", action="store_true", help="show tracebacks (also accepted after the verb)")
+    p.add_argument("--log-level", choices=LOG_LEVELS, default="warning", help="the nodes' diagnostics on stderr from this level on (default warning; also accepted after the verb)")
     debug = argparse.ArgumentParser(add_help=False)
     debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    debug.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS, help="the nodes' diagnostics from this level on")
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     def verb(name: str, summary: str, description: str | None = None) -> argparse.ArgumentParser:
@@ -467,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse prints its own usage line
         return BAD_INPUT if exc.code else 0
+    _set_up_logging(args.log_level)
     try:
         if getattr(args, "config", None):
             args.config = str(resolve_config(args.config))

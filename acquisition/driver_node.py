@@ -14,6 +14,7 @@ count in every block, so that ``acquire`` can realign it after a missed trigger.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 from pathlib import Path
@@ -26,6 +27,8 @@ from acquisition.node import Node, query_config
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
 from drivers.unit.settings import Backend
 from recordings import frame, topics
+
+log = logging.getLogger(__name__)
 
 SLAVE_ARM_TIMEOUT_S = 30.0  # how long a master waits for its slave before giving up
 READ_TIMEOUT_S = 0.2
@@ -175,7 +178,9 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             control.saw(block)  # before the publish, which may wait: a missed trigger is told at once
             t_put = time.perf_counter()
             node.put(rf_key, messages.rf_frame(node.header("rf", rf_key), block))
-            node.counters["publish_wait_us"] += int((time.perf_counter() - t_put) * 1e6)
+            waited = time.perf_counter() - t_put
+            node.counters["publish_wait_us"] += int(waited * 1e6)
+            log.debug("driver-%s: volume %d published (%.2f MB, waited %.1f ms)", driver.name, block.volume, block.data.nbytes / 1e6, waited * 1e3)
             if is_master and rendered is not None:
                 pose, rows = rendered.truth(block.volume)
                 node.put(truth_key, messages.truth_frame(node.header("truth", truth_key), block.volume, pose, rows))

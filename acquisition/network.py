@@ -24,6 +24,7 @@ on ``tls/...`` endpoints, with the lab's CA and each host's certificate.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import threading
@@ -40,6 +41,8 @@ SHM_POOL_BYTES = 256 * 2**20  # per publishing process, at most a quarter of /de
 SHM_DIR = "/dev/shm"
 BLOCK_WAIT_BEFORE_CLOSE_US = 600_000_000  # 10 minutes
 ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
+
+log = logging.getLogger(__name__)
 
 
 class NetworkError(ValueError):
@@ -121,6 +124,7 @@ class SharedMemory:
                     try:
                         self._provider = zenoh.shm.ShmProvider.default_backend(pool)
                         self.pool_bytes = pool
+                        log.info("shared-memory pool of %.0f MiB for frames of %.2f MB", pool / 2**20, size / 1e6)
                     except zenoh.ZError as exc:
                         why = f"no {pool / 2**20:.0f} MiB segment in {SHM_DIR} ({exc})"
                 else:
@@ -155,10 +159,16 @@ def open_session(listen: tuple[str, ...] | list[str] = (), connect: tuple[str, .
         # that gossip its address can reach it directly.
         listen = list(listen) or [("tls" if security is not None and security.tls else "tcp") + "/127.0.0.1:0"]
         try:
-            return zenoh.open(_config(listen, list(connect), security))
+            return _opened(_config(listen, list(connect), security), listen, connect)
         except zenoh.ZError as exc:
             raise NetworkError(f"cannot open the zenoh session on listen={list(listen)} connect={list(connect)}: {exc}") from None
     try:
-        return zenoh.open(_config([HUB], [HUB], security))
+        return _opened(_config([HUB], [HUB], security), [HUB], [HUB])
     except zenoh.ZError:  # the hub port is taken: another node already is the hub
-        return zenoh.open(_config(["tcp/127.0.0.1:0"], [HUB], security))
+        return _opened(_config(["tcp/127.0.0.1:0"], [HUB], security), ["tcp/127.0.0.1:0"], [HUB])
+
+
+def _opened(config: zenoh.Config, listen, connect) -> zenoh.Session:
+    session = zenoh.open(config)
+    log.info("zenoh session %s: listening on %s, connecting to %s", session.zid(), ", ".join(listen), ", ".join(connect) or "nothing")
+    return session

@@ -18,6 +18,7 @@ node's main loop watches to end with exit 1 and a closed file.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import Counter
@@ -28,6 +29,8 @@ from acquisition.errors import RunFailure
 from acquisition.messages import Sequencer, common_header
 from acquisition.network import SharedMemory
 from recordings import frame, topics
+
+log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 1.0
 THROTTLE_PERIOD_S = 1.0  # at most one event per (code, reason) in this time
@@ -109,6 +112,7 @@ class Node:
         self._last_status = 0.0
         self.on_own_event = None  # called with each event frame this node publishes (a recorder records its own)
         self._token = session.liveliness().declare_token(topics.alive(session_name, node_name, run))
+        log.info("%s: joined session %s (run %s)", node_name, session_name, run or "not yet known")
 
     # ---------------------------------------------------------------- the run
     def bind_run(self, run: str) -> None:
@@ -158,7 +162,9 @@ class Node:
         key: other consumers query the config, and the orchestrator's subscription to
         every status would otherwise satisfy the wait before the recorder's link is up.
         A wait that runs out is said in a warning event (the orchestrator shows it)."""
+        t0 = time.monotonic()
         if self.wait_for_subscribers(topics.config(self.session_name), timeout_s):
+            log.info("%s: a recorder's subscription reached it after %.2f s", self.name, time.monotonic() - t0)
             return True
         self.event("warning", "no_recorder", f"no recorder's subscription reached {self.name} within {timeout_s:g} s; going on (its first status may be missing from the recording)")
         return False
@@ -185,6 +191,7 @@ class Node:
             h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message, **extra}
             data = frame.encode(h)
             self.put(key, data)
+        log.debug("%s: event %s %s: %s", self.name, level, code, message)
         if self.on_own_event is not None:
             self.on_own_event(data)
         return data
@@ -219,6 +226,7 @@ class Node:
         key = topics.status(self.session_name, self.name)
         h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": dict(self.counters), "rates": dict(self.rates)}
         self.put(key, frame.encode(h))
+        log.debug("%s: status %s, counters %s", self.name, self.state, h["counters"])
 
     # ---------------------------------------------------------------- failing loudly
     def thread(self, target, name: str) -> threading.Thread:

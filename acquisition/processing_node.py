@@ -18,6 +18,7 @@ ensemble, and leaves once the recorders have written its frames.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import Counter, deque
@@ -33,6 +34,8 @@ from acquisition.pipeline import Pipeline
 from acquisition.priority import lower_this_thread
 from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
 from recordings import frame, topics
+
+log = logging.getLogger(__name__)
 
 QUEUE_VOLUMES = 4  # assembled volumes waiting for the worker (2 x 3.5 MB each for the paper)
 DRAIN_TIMEOUT_S = 120.0
@@ -208,7 +211,9 @@ class ProcessingNode:
 
     def _process(self, volume: int, halves) -> None:
         p = self.pipeline
+        t0 = time.perf_counter()
         r = p.volume(volume, halves)
+        log.debug("%s: volume %d processed in %.0f ms", self.node.name, volume, (time.perf_counter() - t0) * 1e3)
         for key, kind, encode in messages.volume_result_frames(self.cfg.name, volume, r, p.grid, self.cfg.sequence.n_tx, self.with_iq):
             self.node.put(key, encode(self.node.header(kind, key)))
         with self._cv:

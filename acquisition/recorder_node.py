@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import queue
 import threading
 import time
@@ -46,6 +47,8 @@ from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
 from recordings.storage import DiskSignal, DiskWatch
 from recordings.viz import write_views
+
+log = logging.getLogger(__name__)
 
 QUEUE_BYTES = 512 * 2**20  # the writer's queue holds at most this much
 BEHIND_WARNING = 0.75  # an event when the queue is this full
@@ -158,6 +161,7 @@ class Recorder:
         self._wx = self.node.thread(self._write, "recorder-writer")
         self._fetch_config(z)
         self.node.state = "recording"
+        log.info("%s: recording session %s to %s (%s)", node_name, session_name, out, compression)
 
     @property
     def failed(self) -> threading.Event:
@@ -288,6 +292,7 @@ class Recorder:
         now = time.monotonic()
         if self._unflushed and now - self._flushed_at >= self.flush_interval_s:
             self.writer.flush(sync=True, background=True)  # the writer goes on meanwhile
+            log.debug("%s: chunk of %d messages flushed, queue %.1f MiB", self.node.name, self._unflushed, self._queue.bytes / 2**20)
             self._unflushed = 0
             self._flushed_at = now
         elif not self._unflushed:

@@ -40,9 +40,13 @@ def acquire(tmp_path: Path, session: str, env: dict, name: str = "s.mcap") -> Pa
 def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env, session, monkeypatch):
     out = tmp_path / "s.mcap"
     config = session_config(tmp_path, session)
-    p = ulaop("acquire", str(config), "--out", str(out), "--listen", free_endpoint(), env=env)
+    p = ulaop("acquire", str(config), "--out", str(out), "--listen", free_endpoint(), "--log-level", "debug", env=env)
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr
+    # the nodes' diagnostics, handed on by acquire to every node it starts
+    for node, line in (("recorder", "recording session"), ("driver-A", "volume 0 published"), ("driver-B", "volume 0 published"), ("processing", "volume 0 processed")):
+        assert any(f"[{node}]" in s and line in s for s in stderr.splitlines()), (node, line)
+    assert "started recorder (pid" in stderr
     cfg = load_config(config)
     info = inspect(out)
     assert not info.cut

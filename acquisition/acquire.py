@@ -28,6 +28,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import zenoh
 
@@ -35,14 +36,16 @@ from acquisition.config import SessionConfig, expected_recording_bytes
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.messages import new_run_id
 from acquisition.network import open_session, reachable
-from acquisition.node import HELD_SEQ, Node, live_nodes
+from acquisition.node import Node, live_nodes
 from acquisition.parent_watch import child_env
 from acquisition.progress import Progress
 from acquisition.realign import Realigner
+from acquisition.status import AcquireCounters, Counters, DriverCounters, ProcessingCounters, RecorderCounters
 from recordings import frame, topics
 from recordings.storage import check_fits
 
 log = logging.getLogger(__name__)
+C = TypeVar("C", bound=Counters)
 
 STARTUP_TIMEOUT_S = 60.0
 # The processing node and the view are best effort: they skip volumes, the recording must
@@ -79,9 +82,9 @@ class SessionWatch:
     stale: set[str] = field(default_factory=set)
     reported: set[str] = field(default_factory=set)  # optional nodes whose loss was reported
 
-    def counter(self, node: str, name: str) -> int:
-        value = self.status.get(node, {}).get("counters", {}).get(name, 0)
-        return value if isinstance(value, int) else 0
+    def counters(self, node: str, kind: type[C]) -> C:
+        """A node's counters by its last status (its kind's defaults before the first)."""
+        return kind.parse(self.status.get(node, {}).get("counters"))
 
     def state(self, node: str):
         return self.status.get(node, {}).get("state")
@@ -165,7 +168,7 @@ def run_acquire(
         live = _live_nodes(z, cfg.name)
         if live:
             raise UsageError(f"session {cfg.name!r} is running already on this network (nodes alive: {', '.join(live)}); stop it, or give this session another [session] name")
-        node = Node(z, cfg.name, "acquire", run)
+        node = Node(z, cfg.name, "acquire", run, AcquireCounters())
         subs = _watch(z, cfg.name, watch)
         # The children join through this process's endpoints (or the loopback hub).
         endpoints = _endpoint_args((), [*reachable(listen), *connect])
@@ -323,10 +326,11 @@ def _monitor(node: Node, cfg: SessionConfig, volumes: int, watch: SessionWatch, 
                 return failure
             _optional_nodes(node, watch, procs)
             _staleness(node, watch, procs, cfg.network.stale_s, now)
-            blocks = min(watch.counter(n, "blocks") for n in drivers)
+            blocks = min(watch.counters(n, DriverCounters).blocks for n in drivers)
             rate = sum(watch.status.get(n, {}).get("rates", {}).get("bytes_per_s", 0.0) for n in drivers)
-            bar.update(blocks, f"{rate / 1e9:.2f} GB/s, lost {watch.counter('recorder', 'lost')}, recorder backlog {watch.counter('recorder', 'backlog_bytes') / 2**20:.0f} MiB")
-            node.counters["volumes"] = blocks
+            rec = watch.counters("recorder", RecorderCounters)
+            bar.update(blocks, f"{rate / 1e9:.2f} GB/s, lost {rec.lost}, recorder backlog {rec.backlog_bytes / 2**20:.0f} MiB")
+            node.counters.volumes = blocks
             node.publish_status()
             if all(procs[n].poll() == 0 for n in drivers):
                 return None
@@ -411,7 +415,8 @@ def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: Session
         sent = _blocks_sent(watch) if complete else 0
         deadline = time.monotonic() + DRAIN_TIMEOUT_S
         while time.monotonic() < deadline and proc.poll() is None:
-            if watch.counter("processing", "blocks") + watch.counter("processing", "bad_frame") >= sent:
+            taken = watch.counters("processing", ProcessingCounters)
+            if taken.blocks + taken.bad_frame >= sent:
                 break
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
@@ -425,9 +430,9 @@ def _finish_processing(node: Node, proc: subprocess.Popen | None, watch: Session
     if proc.returncode not in (0, -signal.SIGKILL) and "processing" not in watch.reported:
         watch.reported.add("processing")
         node.event("error", "processing_lost", f"the processing node exited with code {proc.returncode}; raw data are recorded, reprocess with ulaop process --from")
-    c = lambda k: watch.counter("processing", k)  # noqa: E731
+    c = watch.counters("processing", ProcessingCounters)
     lost = " (the processing node failed)" if "processing" in watch.reported else ""
-    print(f"processing: {c('processed')} of {c('assembled')} volumes processed live ({c('skipped')} skipped to keep up), {c('localizations')} localizations{lost}")
+    print(f"processing: {c.processed} of {c.assembled} volumes processed live ({c.skipped} skipped to keep up), {c.localizations} localizations{lost}")
 
 
 def _finish_view(proc: subprocess.Popen | None) -> None:
@@ -454,10 +459,11 @@ def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch, node: N
     deadline = time.monotonic() + DRAIN_TIMEOUT_S
     frames, steady_since = -1, time.monotonic()
     while time.monotonic() < deadline and proc.poll() is None:
-        if watch.counter("recorder", "frames") != frames:
-            frames, steady_since = watch.counter("recorder", "frames"), time.monotonic()
-        held = all(watch.counter("recorder", HELD_SEQ + k) >= seq for k, seq in last.items())
-        caught_up = watch.counter("recorder", "backlog_frames") == 0 and frames >= sent
+        rec = watch.counters("recorder", RecorderCounters)
+        if rec.frames != frames:
+            frames, steady_since = rec.frames, time.monotonic()
+        held = all(rec.held_seq.get(k, -1) >= seq for k, seq in last.items())
+        caught_up = rec.backlog_frames == 0 and frames >= sent
         # a status the recorder never got (sent before its subscription reached the node) must not hold us
         if caught_up and (held or time.monotonic() - steady_since > RECORDER_QUIET_S):
             break
@@ -473,7 +479,7 @@ def _finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch, node: N
 
 def _blocks_sent(watch: SessionWatch) -> int:
     """The rf blocks the drivers published, by their last status."""
-    return sum(watch.counter(n, "blocks") for n in list(watch.status) if n.startswith("driver"))
+    return sum(watch.counters(n, DriverCounters).blocks for n in list(watch.status) if n.startswith("driver"))
 
 
 def _summary(out: Path, watch: SessionWatch, session: str) -> None:
@@ -498,7 +504,7 @@ def _summary(out: Path, watch: SessionWatch, session: str) -> None:
     missing = []
     for name in drivers:
         topic = topics.rf(session, name.removeprefix("driver-"))
-        sent, kept = watch.counter(name, "blocks"), info.topics[topic].messages if topic in info.topics else 0
+        sent, kept = watch.counters(name, DriverCounters).blocks, info.topics[topic].messages if topic in info.topics else 0
         if kept < sent:
             missing.append(f"unit {name.removeprefix('driver-')}: {sent - kept} of {sent} blocks sent are not in the recording")
     # a recording that ended early holds none of what came after, counted or not

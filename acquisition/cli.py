@@ -265,7 +265,8 @@ def cmd_process(args) -> int:
             node.stop()
     if node.node.failure is not None:
         raise node.node.failure
-    print(f"processing {cfg.name}: {node.counts['processed']} of {node.counts['assembled']} volumes processed, {node.counts['skipped']} skipped, {node.counts['localizations']} localizations")
+    c = node.counters
+    print(f"processing {cfg.name}: {c.processed} of {c.assembled} volumes processed, {c.skipped} skipped, {c.localizations} localizations")
     return 0
 
 

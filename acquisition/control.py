@@ -135,9 +135,9 @@ class DriverControl:
         c = self.node.counters
         if behind > 0:
             self.misaligned.append(block.volume)
-            c["misaligned_blocks"] += 1
+            c.misaligned_blocks += 1
         if new:
-            c["missed_triggers"] += new
+            c.missed_triggers += new
             then = "waiting to be re-armed" if self.mode == LinkMode.STREAM else "every later volume of the burst is misaligned"
             self.node.event("warning", "missed_trigger", f"unit {self.unit.name}: volume {block.volume}: its transmits fired {behind} event(s) after the master's (it missed {new} trigger(s)); {then}")
             if self.mode == LinkMode.STREAM:
@@ -172,7 +172,7 @@ class DriverControl:
             reply = {"ok": True, **self._run(command)}
         except (CommandError, UnitError) as exc:
             reply = {"ok": False, "error": str(exc)}
-            self.node.counters["refused_commands"] += 1
+            self.node.counters.refused_commands += 1
         query.reply(query.key_expr, json.dumps(reply).encode())
 
     def _run(self, command: Command) -> dict:
@@ -188,7 +188,7 @@ class DriverControl:
         since = self.count.misaligned_since
         self.count.reset()
         self._await_rearm_until = 0.0
-        self.node.counters["rearms"] += 1
+        self.node.counters.rearms += 1
         if self.on_rearm is not None:
             self.on_rearm(command.volume)
         return {"volume": command.volume, "misaligned_since": since}
@@ -203,7 +203,7 @@ class DriverControl:
         message = f"unit {self.unit.name}: {len(lost)} of {self.volumes} volumes lost to {missed} missed trigger(s): {len(self.misaligned)} downloaded misaligned {_listed(self.misaligned)} (from volume {first} on each transmit fired after the master's)"
         if never_arrived:
             message += f", {len(never_arrived)} never acquired {_listed(sorted(never_arrived))} (its count needed triggers past the master's last)"
-        self.node.counters["burst_volumes_lost"] = len(lost)
+        self.node.counters.burst_volumes_lost = len(lost)
         self.node.event("warning", "burst_volumes_lost", message)
 
     def close(self) -> None:

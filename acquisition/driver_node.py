@@ -24,6 +24,7 @@ from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.control import DriverControl
 from acquisition.network import open_session
 from acquisition.node import Node, query_config
+from acquisition.status import DriverCounters
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
 from drivers.unit.settings import Backend
 from recordings import frame, topics
@@ -90,7 +91,7 @@ def run_driver(
         if run is None:
             run = messages.new_run_id() if unit_settings.is_master else _masters_run(z, cfg.name, stop)
         driver, rendered = open_unit(cfg, unit_name, sync_path or default_sync_path(cfg, run))
-        node = Node(z, cfg.name, f"driver-{unit_name}", run)
+        node = Node(z, cfg.name, f"driver-{unit_name}", run, DriverCounters())
         queryable = None
         sent = [topics.rf(cfg.name, unit_name)] + ([topics.truth(cfg.name)] if unit_settings.is_master else [])
         try:
@@ -167,7 +168,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
         try:
             block = driver.read_block(control.read_timeout(READ_TIMEOUT_S))
         except BlockCorrupt as exc:
-            node.counters["corrupt_blocks"] += 1
+            node.counters.corrupt_blocks += 1
             node.event("warning", "block_corrupt", str(exc))
             continue
         if block is None:
@@ -179,21 +180,20 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             t_put = time.perf_counter()
             node.put(rf_key, messages.rf_frame(node.header("rf", rf_key), block))
             waited = time.perf_counter() - t_put
-            node.counters["publish_wait_us"] += int(waited * 1e6)
+            node.counters.publish_wait_us += int(waited * 1e6)
             log.debug("driver-%s: volume %d published (%.2f MB, waited %.1f ms)", driver.name, block.volume, block.data.nbytes / 1e6, waited * 1e3)
             if is_master and rendered is not None:
                 pose, rows = rendered.truth(block.volume)
                 node.put(truth_key, messages.truth_frame(node.header("truth", truth_key), block.volume, pose, rows))
             blocks += 1
             gaps.saw(block.volume)
-            node.counters["blocks"] = blocks
-            node.counters["bytes"] += block.data.nbytes
+            node.counters.blocks = blocks
+            node.counters.bytes += block.data.nbytes
         status = driver.status()
-        node.counters["backlog"] = status.backlog
-        for k, v in driver.link_counters.items():
-            node.counters[f"link_{k}"] = v  # assigned: Counter.update would add
+        node.counters.backlog = status.backlog
+        node.counters.link.update(driver.link_counters)
         elapsed = max(time.monotonic() - t_start, 1e-9)
-        node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters["bytes"] / elapsed}
+        node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters.bytes / elapsed}
         node.publish_status()
         control.serve()
     gaps.end(volumes if not stop.is_set() else gaps.expected)
@@ -219,24 +219,24 @@ class _GapTracker:
         c = self.node.counters
         if volume in self.missing:
             self.missing.discard(volume)
-            c["late_blocks"] += 1
+            c.late_blocks += 1
             self.node.event("warning", "block_late", f"unit {self.unit}: block of volume {volume} arrived late")
         elif volume > self.expected:
             self.missing.update(range(self.expected, volume))
             self.node.event("warning", "block_missing", f"unit {self.unit}: no block for volume(s) {self.expected}..{volume - 1} (yet)")
         self.expected = max(self.expected, volume + 1)
-        c["missing_blocks"] = len(self.missing)
+        c.missing_blocks = len(self.missing)
 
     def realigned(self, volume: int) -> None:
         """The unit was re-armed at ``volume``: those before it not yet seen are given
         up (the realignment's event names them), not missing."""
-        self.node.counters["realign_skipped"] += max(0, volume - self.expected)
+        self.node.counters.realign_skipped += max(0, volume - self.expected)
         self.expected = max(self.expected, volume)
 
     def end(self, volumes: int) -> None:
         """The run is over: blocks never seen up to ``volumes`` are lost."""
         if volumes > self.expected:
             self.missing.update(range(self.expected, volumes))
-        self.node.counters["missing_blocks"] = len(self.missing)
+        self.node.counters.missing_blocks = len(self.missing)
         if self.missing:
             self.node.event("warning", "blocks_lost", f"unit {self.unit}: {len(self.missing)} block(s) never arrived: volumes {sorted(self.missing)[:16]}")

@@ -21,20 +21,19 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
 
 import zenoh
 
 from acquisition.errors import RunFailure
 from acquisition.messages import Sequencer, common_header
 from acquisition.network import SharedMemory
+from acquisition.status import Counters
 from recordings import frame, topics
 
 log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 1.0
 THROTTLE_PERIOD_S = 1.0  # at most one event per (code, reason) in this time
-HELD_SEQ = "held_seq:"  # status counter prefix: the last seq of a key a consumer holds
 STOPPED_GRACE_S = 5.0  # after a stop, how long a node still waits for its frames to be held (acquire kills after 10 s)
 
 
@@ -93,13 +92,13 @@ class _Throttle:
 
 
 class Node:
-    def __init__(self, session: zenoh.Session, session_name: str, node_name: str, run: str | None = None):
+    def __init__(self, session: zenoh.Session, session_name: str, node_name: str, run: str | None = None, counters: Counters | None = None):
         self.z = session
         self.session_name = session_name
         self.name = node_name
         self.run = run
         self.seq = Sequencer()
-        self.counters: Counter[str] = Counter()
+        self.counters = counters if counters is not None else Counters()  # its kind's (acquisition.status)
         self.rates: dict[str, float] = {}
         self.state = "starting"
         self.failed = threading.Event()
@@ -132,7 +131,7 @@ class Node:
         run = header.get("run")
         if self.run is None or run is None or run == self.run:
             return True
-        self.counters["other_run"] += 1
+        self.counters.other_run += 1
         self.report("warning", "other_run", "", f"frames of run {header.get('run')!r} on session {self.session_name!r} (this is run {self.run!r}): ignored")
         return False
 
@@ -224,7 +223,7 @@ class Node:
         self._last_status = now
         self.flush_reports()
         key = topics.status(self.session_name, self.name)
-        h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": dict(self.counters), "rates": dict(self.rates)}
+        h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": self.counters.wire(), "rates": dict(self.rates)}
         self.put(key, frame.encode(h))
         log.debug("%s: status %s, counters %s", self.name, self.state, h["counters"])
 
@@ -286,10 +285,10 @@ class Node:
                 if not (isinstance(name, str) and isinstance(counters, dict)) or not self.accepts(h):
                     return
                 states[name] = h["state"]
+                holds = Counters.parse(counters).held_seq
                 for k in last:
-                    v = counters.get(HELD_SEQ + k)
-                    if isinstance(v, int):
-                        held[(name, k)] = v
+                    if k in holds:
+                        held[(name, k)] = holds[k]
             except (frame.FrameError, KeyError):
                 return
 

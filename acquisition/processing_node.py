@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 
 import numpy as np
 import zenoh
@@ -29,9 +29,10 @@ import zenoh
 from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode, derived_figures
 from acquisition.network import received_bytes
-from acquisition.node import HELD_SEQ, Node, query_config
+from acquisition.node import Node, query_config
 from acquisition.pipeline import Pipeline
 from acquisition.priority import lower_this_thread
+from acquisition.status import ProcessingCounters
 from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
 from recordings import frame, topics
 
@@ -107,10 +108,9 @@ class ProcessingNode:
     def __init__(self, z: zenoh.Session, cfg: SessionConfig, with_iq: bool = False, node_name: str = "processing", run: str | None = None, recorder_wait_s: float = RECORDER_WAIT_S):
         self.cfg = cfg
         self.with_iq = with_iq
-        self.node = Node(z, cfg.name, node_name, run)
+        self.node = Node(z, cfg.name, node_name, run, ProcessingCounters())
         self.pipeline = Pipeline(cfg)
         self.sync = Synchronizer(cfg.units, pairing_window(cfg))
-        self.counts: Counter[str] = Counter()
         self._problem_volumes: dict[str, list[int]] = {}  # the first SUMMARY_VOLUMES of each kind
         self._queue: deque = deque()
         self._cv = threading.Condition()
@@ -125,6 +125,10 @@ class ProcessingNode:
         self._worker = self.node.thread(self._work, "processing")
         self._ticker = self.node.thread(self._tick, "processing-status")
 
+    @property
+    def counters(self) -> ProcessingCounters:
+        return self.node.counters
+
     # ---------------------------------------------------------------- receive side (zenoh thread)
     def _on_rf(self, sample) -> None:
         """zenoh's callback: it must survive any frame (one that raised would be lost
@@ -137,7 +141,7 @@ class ProcessingNode:
 
     def _bad_frame(self, key: str, reason: str, message: str) -> None:
         with self._cv:
-            self.counts["bad_frame"] += 1
+            self.counters.bad_frame += 1
         self.node.report("warning", "bad_frame", reason, f"{key}: {message}")
 
     def _take_rf(self, key: str, data: bytes) -> None:
@@ -157,15 +161,15 @@ class ProcessingNode:
             return
         self.node.bind_run(h.get("run"))  # a node given only the config joins the run of the data
         unit, volume, trigger, clock = h["unit"], h["volume"], h["trigger_ns"], h["unit_clock_ns"]
-        self.node.counters[HELD_SEQ + key] = f.seq  # the payload is this process's copy now
+        self.counters.held_seq[key] = f.seq  # the payload is this process's copy now
         with self._cv:
-            self.counts["blocks"] += 1
+            self.counters.blocks += 1
             done, problems = self.sync.add(unit, volume, trigger, clock, f.payload)
             for v, halves in done:
-                self.counts["assembled"] += 1
+                self.counters.assembled += 1
                 if len(self._queue) >= QUEUE_VOLUMES:
                     self._queue.popleft()
-                    self.counts["skipped"] += 1
+                    self.counters.skipped += 1
                 self._queue.append((v, halves))
             self._cv.notify()
         for p in problems:
@@ -176,8 +180,8 @@ class ProcessingNode:
         that lags could otherwise flood the session with one event per volume); the
         volumes of each kind are listed in one summary event at the end."""
         with self._cv:
-            self.counts[code] += 1
-            n = self.counts[code]
+            n = getattr(self.counters, code) + 1  # a counter per problem code (acquisition.status)
+            setattr(self.counters, code, n)
             listed = self._problem_volumes.setdefault(code, []) if volume >= 0 else None
             if listed is not None and len(listed) < SUMMARY_VOLUMES:
                 listed.append(volume)  # bounded: a unit lagging all session must not grow this
@@ -186,7 +190,7 @@ class ProcessingNode:
 
     def _summarise_problems(self) -> None:
         with self._cv:
-            lost = {code: (self.counts[code], sorted(v)) for code, v in self._problem_volumes.items()}
+            lost = {code: (getattr(self.counters, code), sorted(v)) for code, v in self._problem_volumes.items()}
         if lost:
             detail = "; ".join(f"{code} {n}: volumes {v}{' ...' if n > len(v) else ''}" for code, (n, v) in sorted(lost.items()))
             self.node.event("warning", "sync_summary", f"volumes not assembled or not clean: {detail}")
@@ -217,16 +221,16 @@ class ProcessingNode:
         for key, kind, encode in messages.volume_result_frames(self.cfg.name, volume, r, p.grid, self.cfg.sequence.n_tx, self.with_iq):
             self.node.put(key, encode(self.node.header(kind, key)))
         with self._cv:
-            self.counts["processed"] += 1
+            self.counters.processed += 1
         if p.ready():
             self._publish_locs(*p.localize())
 
     def _publish_locs(self, locs, info) -> None:
         for _, found, key, kind, encode in messages.loc_result_frames(self.cfg.name, locs):
             self.node.put(key, encode(self.node.header(kind, key)))
-            self.counts["localizations"] += found
+            self.counters.localizations += found
         if info.get("dropped_volumes"):
-            self.counts["unfiltered"] += info["dropped_volumes"]
+            self.counters.unfiltered += info["dropped_volumes"]
 
     def _tick(self) -> None:
         """Status once a period even while the worker spends seconds on one volume."""
@@ -237,11 +241,9 @@ class ProcessingNode:
     def _status(self) -> None:
         elapsed = max(time.monotonic() - self._t0, 1e-9)
         with self._cv:
-            for k, v in self.counts.items():
-                self.node.counters[k] = v
-            self.node.counters["queued"] = len(self._queue)
-        self.node.rates["processed_volumes_per_s"] = self.counts["processed"] / elapsed
-        self.node.rates["assembled_volumes_per_s"] = self.counts["assembled"] / elapsed
+            self.counters.queued = len(self._queue)
+        self.node.rates["processed_volumes_per_s"] = self.counters.processed / elapsed
+        self.node.rates["assembled_volumes_per_s"] = self.counters.assembled / elapsed
         self.node.publish_status()
 
     def stop(self, stop: threading.Event | None = None) -> None:

@@ -42,7 +42,8 @@ import zenoh
 
 from acquisition.config import ConfigError, SessionConfig
 from acquisition.network import received_bytes
-from acquisition.node import HELD_SEQ, Node, query_config
+from acquisition.node import Node, query_config
+from acquisition.status import RecorderCounters
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
 from recordings.storage import DiskSignal, DiskWatch
@@ -136,7 +137,7 @@ class Recorder:
         disk: DiskWatch | None = None,
     ):
         self._own: deque[bytes] = deque()  # this node's own events, recorded by the writer
-        self.node = Node(z, session_name, node_name, run)
+        self.node = Node(z, session_name, node_name, run, RecorderCounters())
         self.node.on_own_event = self._own.append
         self.session_name = session_name
         self.out = out
@@ -230,7 +231,7 @@ class Recorder:
         """One frame: checked by the codec, written verbatim, then what derives from it."""
         f = _checked(data) if checked is None else checked
         if isinstance(f, frame.FrameError):
-            self.node.counters[f"bad_frames_{f.reason}"] += 1
+            self.node.counters.bad_frames[f.reason] += 1
             self.node.report("warning", "bad_frame", f.reason, f"{key}: {f}")
             return
         if not self.node.accepts(f.header):
@@ -250,7 +251,7 @@ class Recorder:
         except OSError:
             raise
         except Exception as exc:  # a frame whose fields do not make a view: recorded, not shown
-            self.node.counters[f"view_errors_{f.kind}"] += 1
+            self.node.counters.view_errors[f.kind] += 1
             self.node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no /viz view ({type(exc).__name__}: {exc})")
 
     def _account(self, key: str, f: frame.Frame, size: int) -> None:
@@ -259,13 +260,13 @@ class Recorder:
         stream = (key, node if isinstance(node, str) else None) if f.kind == "event" else (key, None)  # events: one seq per node
         expected = self._next_seq.get(stream, 0)
         if seq > expected:
-            self.node.counters["lost"] += seq - expected  # a gap in seq is a loss (SPEC section 4)
+            self.node.counters.lost += seq - expected  # a gap in seq is a loss (SPEC section 4)
             self.node.report("warning", "frames_lost", key, f"{key}: {seq - expected} frame(s) missing before seq {seq}")
         elif seq < expected:  # a publisher's seq only grows: this frame is repeated or out of place
-            self.node.counters["out_of_order"] += 1
+            self.node.counters.out_of_order += 1
             self.node.report("warning", "frames_out_of_order", key, f"{key}: seq {seq} after seq {expected - 1}")
         self._next_seq[stream] = max(expected, seq + 1)
-        self.node.counters[HELD_SEQ + key] = self._next_seq[stream] - 1  # publishers wait on it before they leave
+        self.node.counters.held_seq[key] = self._next_seq[stream] - 1  # publishers wait on it before they leave
         self.stats.last_seq[key] = self._next_seq[stream] - 1
         self.stats.frames[key] += 1
         self.stats.bytes += size
@@ -277,7 +278,7 @@ class Recorder:
         try:
             SessionConfig.from_dict(f.header["config"], source=f"{key} seq {f.seq}")
         except ConfigError as exc:
-            self.node.counters["bad_frames_config"] += 1
+            self.node.counters.bad_frames["config"] += 1
             self.node.report("warning", "bad_frame", "config", f"{key} seq {f.seq}: not a session config, no session metadata from it ({exc})")
             return
         self.writer.set_session(json.dumps(f.header["config"]))
@@ -332,11 +333,11 @@ class Recorder:
         backlog = self._queue.bytes
         self.stats.max_backlog_bytes = max(self.stats.max_backlog_bytes, backlog)
         n = self.node.counters
-        n["frames"] = sum(self.stats.frames.values())
-        n["bytes"] = self.stats.bytes
-        n["backlog_frames"] = self._queue.qsize()
-        n["backlog_bytes"] = backlog
-        n["max_backlog_bytes"] = self.stats.max_backlog_bytes
+        n.frames = sum(self.stats.frames.values())
+        n.bytes = self.stats.bytes
+        n.backlog_frames = self._queue.qsize()
+        n.backlog_bytes = backlog
+        n.max_backlog_bytes = self.stats.max_backlog_bytes
         if backlog > BEHIND_WARNING * QUEUE_BYTES and not self._warned:
             self._warned = True
             self.node.event("warning", "recorder_behind", f"{self.out}: the disk is not keeping up, {backlog / 2**20:.0f} MiB queued; the sources are being slowed")

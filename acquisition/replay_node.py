@@ -20,6 +20,7 @@ from acquisition.config import UNIT_NAMES
 from acquisition.errors import RunFailure
 from acquisition.network import open_session
 from acquisition.node import Node, live_nodes
+from acquisition.status import ReplayCounters
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import acquired, frame_messages, paced, renamed
@@ -37,7 +38,7 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
     if config is not None and new_session:
         config = renamed(config, new_session)
     with open_session(listen, connect, security) as z:
-        node = Node(z, session, "replay", run)  # the recorded run: its frames carry it
+        node = Node(z, session, "replay", run, ReplayCounters())  # the recorded run: its frames carry it
         asked = threading.Event()
 
         def answer(query) -> None:
@@ -65,7 +66,7 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
                         last[key] = frame.peek_header(data)["seq"]
                     except frame.FrameError:
                         pass  # replayed as recorded; its consumers reject it
-                node.counters["frames"] = sent
+                node.counters.frames = sent
                 node.publish_status()
             # Large frames live in this process's shared memory until the consumers take them.
             failed = node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)

@@ -29,11 +29,12 @@ DEFAULT_MAX_PENDING = 64
 DRIFT_TOLERANCE_PPM = 50.0
 OFFSET_TOLERANCE_NS = 1000.0
 MIN_FIT_SPAN_NS = 1e6  # below 1 ms of triggers, 1 ns ticks cannot resolve 50 ppm well
+PROBLEM_CODES = ("missed_trigger", "trigger_mismatch", "incomplete", "duplicate", "late", "clock_drift", "clock_offset")  # event codes too
 
 
 @dataclass(frozen=True)
 class SyncProblem:
-    code: str  # "missed_trigger" | "trigger_mismatch" | "incomplete" | "duplicate" | "late" | "clock_drift" | "clock_offset"
+    code: str  # one of PROBLEM_CODES
     volume: int
     units: tuple[str, ...]
     message: str

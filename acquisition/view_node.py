@@ -17,6 +17,7 @@ import foxglove
 
 from acquisition.network import open_session, received_bytes
 from acquisition.node import Node
+from acquisition.status import ViewCounters
 from recordings import frame, topics
 from recordings.viz import VIZ_TOPICS, message_encoding, viz_messages, viz_schema
 
@@ -61,7 +62,7 @@ class LiveView:
             f = frame.decode(data)
         except frame.FrameError as exc:
             with self.lock:
-                node.counters["bad_frames"] += 1
+                node.counters.bad_frames += 1
             node.report("warning", "bad_frame", exc.reason, f"{key}: {exc}")
             return
         try:
@@ -69,11 +70,11 @@ class LiveView:
                 if not node.accepts(f.header):
                     return
                 node.bind_run(f.header.get("run"))
-                node.counters[f"{f.kind}_frames"] += 1
-                node.counters["messages"] += self.view.show(f)
+                node.counters.frames[f.kind] += 1
+                node.counters.messages += self.view.show(f)
         except Exception as exc:  # noqa: BLE001 - fields that make no view
             with self.lock:
-                node.counters["view_errors"] += 1
+                node.counters.view_errors += 1
             node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
 
 
@@ -92,8 +93,7 @@ def run_view(
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
     with open_session(listen, connect, security) as z:
-        node = Node(z, session, "view", run)
-        node.counters["port"] = view.port
+        node = Node(z, session, "view", run, ViewCounters(port=view.port))
         live = LiveView(node, view)
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session), topics.status(session, "*")]
         subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), received_bytes(sample.payload))) for k in keys]

@@ -23,13 +23,16 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from acquisition.config import builtin_config_path
 from acquisition.network import open_session
 from acquisition.node import live_nodes
+from acquisition.status import Counters
 from recordings import frame, topics
 
 REPO = Path(__file__).resolve().parents[1]
+C = TypeVar("C", bound=Counters)
 STOP_TIMEOUT_S = 60.0  # a stopped node closes its file and leaves within this
 
 
@@ -223,9 +226,9 @@ class SessionWatch:
             return
         self.status[h["node"]] = h
 
-    def counter(self, node: str, name: str) -> int:
-        """The last status counter ``name`` of ``node`` (0 before it reported one)."""
-        return self.status.get(node, {}).get("counters", {}).get(name, 0)
+    def counters(self, node: str, kind: type[C]) -> C:
+        """``node``'s counters by its last status (``kind``'s defaults before the first)."""
+        return kind.parse(self.status.get(node, {}).get("counters"))
 
     def alive(self) -> set[str]:
         """The nodes of the session whose liveliness token is up now."""

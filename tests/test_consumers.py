@@ -127,7 +127,7 @@ def test_a_flood_of_bad_frames_makes_one_event_per_second_carrying_the_count(zse
     reports = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
     reports = [h for h in reports if h["code"] == "bad_frame"]
     assert 2 <= len(reports) <= 4  # one a second, and the rest at the end
-    assert sum(h["count"] for h in reports) == n == rec.node.counters["bad_frames_version"]
+    assert sum(h["count"] for h in reports) == n == rec.node.counters.bad_frames["version"]
 
 
 def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
@@ -139,7 +139,7 @@ def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
     rec.stop()
     data = [m.data for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
     assert mine in data and theirs not in data
-    assert rec.node.counters["other_run"] == 1
+    assert rec.node.counters.other_run == 1
 
 
 def test_a_repeated_or_reordered_seq_is_recorded_counted_and_reported(zsession, tmp_path):
@@ -150,8 +150,8 @@ def test_a_repeated_or_reordered_seq_is_recorded_counted_and_reported(zsession, 
         key, data = good_event(seq)
         rec.take(key, time.time_ns(), data)
     rec.stop()
-    assert (rec.node.counters["lost"], rec.node.counters["out_of_order"]) == (1, 1)
-    assert rec.node.counters[f"held_seq:{topics.event(S)}"] == 4
+    assert (rec.node.counters.lost, rec.node.counters.out_of_order) == (1, 1)
+    assert rec.node.counters.held_seq[topics.event(S)] == 4
     headers = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
     assert [h["seq"] for h in headers if h["node"] == "tester"] == [0, 1, 3, 1, 4]
     (report,) = [h for h in headers if h["code"] == "frames_out_of_order"]
@@ -170,9 +170,10 @@ def processing(zsession):
 @pytest.fixture(scope="module")
 def live_view(zsession):
     from acquisition.node import Node
+    from acquisition.status import ViewCounters
 
     server = ViewServer("127.0.0.1", 0, "test")
-    node = Node(zsession, S, "view")
+    node = Node(zsession, S, "view", counters=ViewCounters())
     yield LiveView(node, server)
     node.close()
     server.stop()
@@ -180,10 +181,10 @@ def live_view(zsession):
 
 @pytest.mark.parametrize("kind", sorted(KEYS))
 def test_the_processing_node_and_the_view_skip_a_poison_frame_of_each_kind(processing, live_view, kind):
-    before = processing.counts["bad_frame"], live_view.node.counters["view_errors"] + live_view.node.counters["bad_frames"]
+    before = processing.counters.bad_frame, live_view.node.counters.view_errors + live_view.node.counters.bad_frames
     processing._take_rf(topics.rf(S, "A"), poison(kind))
     live_view.take(KEYS[kind], poison(kind))
-    assert processing.counts["bad_frame"] == before[0] + 1
+    assert processing.counters.bad_frame == before[0] + 1
     assert not processing.node.failed.is_set() and not live_view.node.failed.is_set()
 
 
@@ -203,11 +204,11 @@ def test_the_processing_node_refuses_an_rf_frame_whose_shape_does_not_fit_the_se
         "fs_hz": seq.fs_hz,
         "t0_s": seq.t0_s,
     }
-    before = processing.counts["bad_frame"], processing.counts["blocks"]
+    before = processing.counters.bad_frame, processing.counters.blocks
     processing._take_rf(topics.rf(S, "A"), frame.encode(h, np.zeros((seq.n_tx, 256, seq.n_samples + 1), np.int16)))
-    assert (processing.counts["bad_frame"], processing.counts["blocks"]) == (before[0] + 1, before[1])
+    assert (processing.counters.bad_frame, processing.counters.blocks) == (before[0] + 1, before[1])
     processing._take_rf(topics.rf(S, "A"), frame.encode(h, np.zeros((seq.n_tx, 256, seq.n_samples), np.int16)))
-    assert processing.counts["blocks"] == before[1] + 1  # the same header with the right payload is taken
+    assert processing.counters.blocks == before[1] + 1  # the same header with the right payload is taken
 
 
 # --- fuzzing --------------------------------------------------------------------------

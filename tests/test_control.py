@@ -10,6 +10,7 @@ import pytest
 from acquisition.control import MAX_COMMAND_BYTES, CommandError, DriverControl, encode_command, parse_command, parse_reply
 from acquisition.network import open_session
 from acquisition.node import Node
+from acquisition.status import DriverCounters
 from drivers.sim.backend import simulated_units
 from recordings import topics
 from tests.nodes import free_endpoint
@@ -74,7 +75,7 @@ def test_a_driver_answers_a_bad_command_with_an_error_and_obeys_a_good_one(quick
     for name in ("B", "A"):
         units[name].start()
     with open_session([free_endpoint()]) as z:
-        node = Node(z, "control-test", "driver-A")
+        node = Node(z, "control-test", "driver-A", counters=DriverCounters())
         control = DriverControl(node, units["A"], cfg.unit("A"), cfg.sequence, cfg.volumes, "stream")
         key = topics.control("control-test", "driver-A")
         try:
@@ -87,7 +88,7 @@ def test_a_driver_answers_a_bad_command_with_an_error_and_obeys_a_good_one(quick
             assert units["A"].read_block(0.05) is None  # held
             assert _ask(z, control, key, encode_command("resume")) == {"ok": True}
             assert [units["A"].read_block(1.0).volume for _ in range(cfg.volumes - 1)] == list(range(1, cfg.volumes))
-            assert node.counters["refused_commands"] == 2
+            assert node.counters.refused_commands == 2
         finally:
             control.close()
             node.close()

@@ -18,6 +18,7 @@ import pytest
 
 from acquisition.config import load_config
 from acquisition.simulation import render
+from acquisition.status import DriverCounters, RecorderCounters
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames
 from tests.nodes import SessionWatch, free_endpoint, slow_config, ulaop, wait_until
@@ -94,7 +95,7 @@ def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, en
                 tester.put(topics.config(session), frame.encode(h))
             tester.event("info", "ping", f"good {k}")
         wait_until(
-            lambda: watch.counter("recorder", f"held_seq:{topics.event(session)}") >= 20 and watch.counter("recorder", f"held_seq:{topics.config(session)}") == 0,
+            lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.event(session)] >= 20 and watch.counters("recorder", RecorderCounters).held_seq[topics.config(session)] == 0,
             30,
             "the recorder to hold every frame",
         )
@@ -135,8 +136,8 @@ def test_a_recorder_killed_mid_session_ends_acquire_and_loses_at_most_the_flush_
     out, ep = tmp_path / "killed.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}") >= 12, 120, "the recorder to hold 12 blocks of unit A")
-        held = watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}")
+        wait_until(lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.rf(session, "A")] >= 12, 120, "the recorder to hold 12 blocks of unit A")
+        held = watch.counters("recorder", RecorderCounters).held_seq[topics.rf(session, "A")]
         pid = node_pid(config, "record")
         t_kill = time.monotonic()
         os.kill(pid, signal.SIGKILL)
@@ -162,7 +163,7 @@ def test_nodes_stopped_and_continued_are_reported_stale_and_the_session_complete
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
     hung = {"driver-B": f"driver {config} --unit B", "recorder": "record", "processing": "process"}
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("driver-B", "blocks") >= 4, 120, "unit B to stream")
+        wait_until(lambda: watch.counters("driver-B", DriverCounters).blocks >= 4, 120, "unit B to stream")
         for node, verb in hung.items():
             pid = node_pid(config, verb)
             os.kill(pid, signal.SIGSTOP)
@@ -189,7 +190,7 @@ def test_killing_acquire_leaves_no_node_running_and_the_recording_closed(tmp_pat
     out, ep = tmp_path / "orphan.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}") >= 4, 120, "the recorder to hold blocks")
+        wait_until(lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.rf(session, "A")] >= 4, 120, "the recorder to hold blocks")
     assert len(processes_of(str(config))) >= 4  # acquire, recorder, processing, two drivers
     p.proc.send_signal(signal.SIGKILL)
     p.wait(30)
@@ -204,7 +205,7 @@ def test_a_second_acquire_of_a_running_session_is_refused_and_the_first_goes_on(
     ep = free_endpoint()
     first = ulaop("acquire", str(config), "--out", str(tmp_path / "first.mcap"), "--listen", ep, env=env)
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("driver-A", "blocks") >= 2, 120, "the first session to stream")
+        wait_until(lambda: watch.counters("driver-A", DriverCounters).blocks >= 2, 120, "the first session to stream")
     second = ulaop("acquire", str(config), "--out", str(tmp_path / "second.mcap"), "--listen", free_endpoint(), "--connect", ep, env=env)
     assert second.wait(60) == 2, second.stderr
     errors = error_lines(second.stderr)
@@ -227,7 +228,7 @@ def test_nodes_of_the_same_session_name_with_another_run_are_not_recorded(tmp_pa
         assert mine.wait_for_subscribers(topics.event(session), 30)
         mine.event("info", "x", "from this run")  # one zenoh session: delivered in this order
         theirs.event("info", "x", "from another run")
-        wait_until(lambda: watch.counter("recorder", "other_run") >= 1, 30, "the recorder to take both")
+        wait_until(lambda: watch.counters("recorder", RecorderCounters).other_run >= 1, 30, "the recorder to take both")
         mine.close()
         theirs.close()
     assert rec.stop() == 0, rec.stderr
@@ -257,7 +258,7 @@ def test_a_disk_filling_mid_session_warns_then_ends_the_recording_closed_and_ind
     out, ep = small_disk / "session.mcap", free_endpoint()
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", ep, env=env)
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("recorder", f"held_seq:{topics.rf(session, 'A')}") >= 2, 120, "the recorder to hold blocks")
+        wait_until(lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.rf(session, "A")] >= 2, 120, "the recorder to hold blocks")
         # another program takes the disk: the reserve to close the file and 20 MB are left,
         # seconds of this session's data
         free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize

@@ -97,7 +97,7 @@ def test_a_stopped_publisher_still_waits_for_its_consumers_to_hold_what_it_sent(
     """A driver stopped by acquire (or whose unit faulted) must not leave while its last
     frames sit unread in its pool; but it leaves STOPPED_GRACE_S after the stop at most."""
     from acquisition import node as node_module
-    from acquisition.node import HELD_SEQ, Node
+    from acquisition.node import Node
 
     monkeypatch.setattr(node_module, "STOPPED_GRACE_S", 2.0)
     ep = free_endpoint()
@@ -109,7 +109,7 @@ def test_a_stopped_publisher_still_waits_for_its_consumers_to_hold_what_it_sent(
 
         def hold_later() -> None:
             time.sleep(0.8)
-            recorder.counters[HELD_SEQ + key] = 0
+            recorder.counters.held_seq[key] = 0
             recorder.publish_status(force=True)
 
         holder = threading.Thread(target=hold_later)

@@ -16,6 +16,7 @@ import pytest
 from acquisition.config import load_config
 from acquisition.pipeline import processing_grid
 from acquisition.simulation import render
+from acquisition.status import DriverCounters, ProcessingCounters, RecorderCounters
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair
 from tests.nodes import SessionWatch, free_endpoint, session_config, slow_config, ulaop, wait_until
@@ -83,7 +84,11 @@ def test_replay_into_a_fresh_recorder_gives_identical_frames(tmp_path, env, sess
         stdout, stderr = rep.communicate(timeout=120)
         assert rep.returncode == 0, stderr
         sent = int(re.search(r"(\d+) frames replayed", stdout).group(1))
-        wait_until(lambda: watch.counter("recorder", "frames") >= sent and watch.counter("recorder", "backlog_frames") == 0, 60, f"the recorder to write the {sent} frames replayed")
+        wait_until(
+            lambda: watch.counters("recorder", RecorderCounters).frames >= sent and watch.counters("recorder", RecorderCounters).backlog_frames == 0,
+            60,
+            f"the recorder to write the {sent} frames replayed",
+        )
     assert rec.stop() == 0, rec.stderr
 
     a, b = frames_by_topic(first), frames_by_topic(second)
@@ -169,7 +174,7 @@ def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(t
     # wait until unit B's driver streams, then kill it as a crash would
     pid = wait_until(lambda: pid_of(f"acquisition.cli driver {cfg_path} --unit B"), 120, "unit B's driver process", interval_s=0.1)
     with SessionWatch(ep, session) as watch:
-        wait_until(lambda: watch.counter("driver-B", "blocks") >= 2, 60, "unit B's driver to send its first blocks")
+        wait_until(lambda: watch.counters("driver-B", DriverCounters).blocks >= 2, 60, "unit B's driver to send its first blocks")
     t_kill = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
@@ -202,7 +207,7 @@ def test_a_corrupt_frame_on_the_wire_is_counted_reported_and_skipped(tmp_path, e
         loc.put(b"garbage, not a frame")
         event.put(good)
         # the good event and the recorder's own two bad_frame events
-        wait_until(lambda: watch.counter("recorder", "frames") >= 3, 60, "the recorder to take in the three frames")
+        wait_until(lambda: watch.counters("recorder", RecorderCounters).frames >= 3, 60, "the recorder to take in the three frames")
     assert rec.stop() == 0, rec.stderr
     got = frames_by_topic(out)
     assert topics.loc(session) not in got  # both bad frames skipped
@@ -324,7 +329,7 @@ def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_r
         rep = ulaop("replay", str(rec), "--raw", "--rate", "1", "--connect", ep, env=env)
         assert rep.wait(timeout=120) == 0, rep.stderr
         # --raw: the recorded processing node's status is not replayed, so this is the new node's
-        wait_until(lambda: watch.counter("processing", "assembled") >= 6, 60, "the processing node to pair all 6 volumes")
+        wait_until(lambda: watch.counters("processing", ProcessingCounters).assembled >= 6, 60, "the processing node to pair all 6 volumes")
     node.send_signal(signal.SIGINT)
     stdout, stderr = node.communicate(timeout=120)
     assert node.returncode == 0, stderr

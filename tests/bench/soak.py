@@ -26,6 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from acquisition.status import ProcessingCounters  # noqa: E402
 from recordings import frame, topics  # noqa: E402
 from recordings.mcap_io import inspect, iter_frames  # noqa: E402
 
@@ -123,7 +124,7 @@ def main(argv=None) -> dict:
     wall = time.monotonic() - t0
     info = inspect(rec)
     triggers: dict[int, int] = {}
-    to_recorder, to_volume, final = [], [], {}
+    to_recorder, to_volume, final = [], [], ProcessingCounters()
     for m in iter_frames(rec):
         if m.message_encoding != topics.FRAME_ENCODING:
             continue
@@ -134,7 +135,7 @@ def main(argv=None) -> dict:
         elif h["kind"] == "volume" and h["volume"] in triggers:
             to_volume.append((h["stamp_ns"] - triggers[h["volume"]]) / 1e6)
         elif h["kind"] == "status" and h.get("node") == "processing":
-            final = h["counters"]
+            final = ProcessingCounters.parse(h["counters"])
     result = {
         "exit": acq.returncode,
         "wall_s": wall,
@@ -145,7 +146,7 @@ def main(argv=None) -> dict:
         "gb_recorded": info.bytes / 1e9,
         "latency_to_recorder_ms": percentiles(to_recorder) if to_recorder else None,
         "latency_to_processed_volume_ms": percentiles(to_volume) if to_volume else None,
-        "processing": {k: final.get(k, 0) for k in ("assembled", "processed", "skipped", "incomplete", "localizations")},
+        "processing": {k: getattr(final, k) for k in ("assembled", "processed", "skipped", "incomplete", "localizations")},
         "memory_mb": {},
         "acquire_summary_mb": summary_mb,
     }

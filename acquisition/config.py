@@ -12,6 +12,8 @@ import json
 import math
 import re
 import tomllib
+import types
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -26,18 +28,14 @@ from drivers.unit.settings import (
     CHANNELS_PER_UNIT,
     MASTER_CLOCK_HZ,
     Backend,
-    BubbleModel,
     FaultSettings,
-    LinkMode,
     LinkSettings,
-    Pacing,
-    ProbeMotion,
     ProbeSettings,
     Role,
-    Scene,
     SequenceSettings,
     SimSettings,
     UnitSettings,
+    setting,
 )
 from processing import acoustics, probe
 from processing.backends import ComputeBackend
@@ -82,6 +80,106 @@ class ConfigError(ValueError):
         super().__init__(f"{source}: {key}: {message}")
 
 
+# --------------------------------------------------------------------------- reading values
+# What a key's value may be, by its field's type (:func:`_reader`) or its setting's ``read``.
+def _number(v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(f"expected a number, got {type(v).__name__} {v!r}")
+    if not math.isfinite(v):
+        raise ValueError(f"expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _integer(v) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"expected an integer, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _string(v) -> str:
+    if not isinstance(v, str):
+        raise TypeError(f"expected a string, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _boolean(v) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"expected true or false, got {v!r}")
+    return v
+
+
+def _choice(*options):
+    """A string among ``options``; given one StrEnum class, its members (and the member is returned)."""
+    enum = options[0] if len(options) == 1 and isinstance(options[0], type) and issubclass(options[0], StrEnum) else None
+    names = tuple(options[0]) if enum else options
+
+    def parse(v):
+        v = _string(v)
+        if v not in names:
+            raise ValueError(f"{v!r} is not one of {', '.join(names)}")
+        return enum(v) if enum else v
+
+    return parse
+
+
+def _list_of(item, length: int | None = None):
+    def parse(v):
+        if not isinstance(v, list):
+            raise TypeError(f"expected a list, got {type(v).__name__}")
+        if length is not None and len(v) != length:
+            raise ValueError(f"expected {length} values, got {len(v)}")
+        return tuple(item(x) for x in v)
+
+    return parse
+
+
+def _svd_cutoff(v):
+    if v == "auto":
+        return None
+    lo, hi = _list_of(_integer, 2)(v)
+    if not 0 <= lo < hi:
+        raise ValueError(f'expected "auto" or [first kept, first dropped] with 0 <= first < second, got {list(v)!r}')
+    return (lo, hi)
+
+
+def _unit_volume(v):
+    v = _list_of(lambda x: x)(v)
+    if len(v) != 2 or _string(v[0]) not in UNIT_NAMES:
+        raise ValueError(f'expected ["A"|"B", volume], got {list(v)!r}')
+    return (v[0], _integer(v[1]))
+
+
+def _unit_volume_s(v):
+    v = _list_of(lambda x: x)(v)
+    if len(v) != 3 or _string(v[0]) not in UNIT_NAMES or not 0 < _number(v[2]) <= 60:
+        raise ValueError(f'expected ["A"|"B", volume, seconds (0..60)], got {list(v)!r}')
+    return (v[0], _integer(v[1]), _number(v[2]))
+
+
+def _unit_volume_n(v):
+    v = _list_of(lambda x: x)(v)
+    if len(v) != 3 or _string(v[0]) not in UNIT_NAMES:
+        raise ValueError(f'expected ["A"|"B", volume, n_volumes], got {list(v)!r}')
+    return (v[0], _integer(v[1]), _integer(v[2]))
+
+
+def _existing_file(v) -> str:
+    path = _string(v)
+    if not Path(path).is_file():
+        raise ValueError(f"{path!r}: no such file")
+    return path
+
+
+def _table(v) -> dict:
+    if not isinstance(v, dict):
+        raise TypeError(f"expected a table, got {type(v).__name__}")
+    return v
+
+
+def _increasing(b) -> bool:
+    return b[0] < b[1]
+
+
 @dataclass(frozen=True)
 class ReceiveSettings:
     fs_hz: float
@@ -96,18 +194,18 @@ class ProcessingSettings:
 
     enabled: bool = True
     backend: ComputeBackend = ComputeBackend.AUTO  # beamforming
-    roi_x_m: tuple[float, float] | None = None  # None: the imaged box of [receive]
-    roi_y_m: tuple[float, float] | None = None
-    roi_z_m: tuple[float, float] | None = None
-    voxel_m: tuple[float, float, float] = (1.5e-4, 1.5e-4, 1.0e-4)
-    f_number: float = 1.0
+    roi_x_m: tuple[float, float] | None = setting(None, check=_increasing)  # None: the imaged box of [receive]
+    roi_y_m: tuple[float, float] | None = setting(None, check=_increasing)
+    roi_z_m: tuple[float, float] | None = setting(None, check=lambda b: 0 < b[0] < b[1])
+    voxel_m: tuple[float, float, float] = setting((1.5e-4, 1.5e-4, 1.0e-4), check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
+    f_number: float = setting(1.0, check=lambda v: 0 < v <= 10)
     motion: MotionCorrection = MotionCorrection.AFFINE
-    ffd_every: int = 10  # stage 2 on every n-th processed volume (the others reuse the last)
+    ffd_every: int = setting(10, check=lambda v: v >= 1)  # stage 2 on every n-th processed volume (the others reuse the last)
     clutter: Clutter = Clutter.SVD
-    svd_ensemble: int = 64  # volumes per clutter-filter block
-    svd_cutoff: tuple[int, int] | None = None  # (first kept, first dropped) singular vector; None: automatic
-    sr_voxel_m: float = 2.0e-5
-    echo_delay_s: float = 0.0  # the contrast agent's echo onset behind a linear scatterer's (calibration)
+    svd_ensemble: int = setting(64, check=lambda v: 8 <= v <= 1024)  # volumes per clutter-filter block
+    svd_cutoff: tuple[int, int] | None = setting(None, read=_svd_cutoff)  # (first kept, first dropped) singular vector; None: automatic
+    sr_voxel_m: float = setting(2.0e-5, check=lambda v: 1e-6 <= v <= 1e-3)
+    echo_delay_s: float = setting(0.0, check=lambda v: -1e-6 <= v <= 1e-6)  # the contrast agent's echo onset behind a linear scatterer's (calibration)
 
 
 @dataclass(frozen=True)
@@ -118,12 +216,12 @@ class NetworkSettings:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     user: str | None = None  # this node's zenoh user name
-    password_file: str | None = None  # holds this node's password (one line)
-    users_file: str | None = None  # zenoh's "user:password" lines: who may connect
-    tls_ca: str | None = None  # PEM: the lab's certificate authority
-    tls_certificate: str | None = None  # PEM: this host's certificate (signed by tls_ca)
-    tls_private_key: str | None = None  # PEM: its private key
-    stale_s: float = 5.0  # a node whose last status is older than this is reported stale
+    password_file: str | None = setting(None, read=_existing_file)  # holds this node's password (one line)
+    users_file: str | None = setting(None, read=_existing_file)  # zenoh's "user:password" lines: who may connect
+    tls_ca: str | None = setting(None, read=_existing_file)  # PEM: the lab's certificate authority
+    tls_certificate: str | None = setting(None, read=_existing_file)  # PEM: this host's certificate (signed by tls_ca)
+    tls_private_key: str | None = setting(None, read=_existing_file)  # PEM: its private key
+    stale_s: float = setting(5.0, check=lambda v: 0.5 <= v <= 3600)  # a node whose last status is older than this is reported stale
 
     @property
     def tls(self) -> bool:
@@ -136,8 +234,8 @@ class NetworkSettings:
 
 @dataclass(frozen=True)
 class RecordingSettings:
-    compression: str = "lz4"
-    flush_interval_s: float = 1.0  # the chunk in progress is closed and synced at least this often
+    compression: Compression = Compression.LZ4
+    flush_interval_s: float = setting(1.0, check=lambda v: 0.05 <= v <= 3600)  # the chunk in progress is closed and synced at least this often
 
 
 @dataclass(frozen=True)
@@ -205,10 +303,15 @@ def _build(cls, data):
         extra = set(data) - set(fields)
         if extra:
             raise KeyError(f"unknown field(s) {sorted(extra)} in {cls.__name__}")
+        hints = typing.get_type_hints(cls)
         kwargs = {}
         for name, value in data.items():
             _check_scalar(cls.__name__, name, fields[name].type, value)
-            kwargs[name] = _build(_TYPES.get((cls.__name__, name)), value)
+            hint = hints[name]
+            if isinstance(hint, type) and issubclass(hint, StrEnum):  # a choice: one of its members (ValueError)
+                kwargs[name] = hint(value)
+            else:
+                kwargs[name] = _build(_TYPES.get((cls.__name__, name)), value)
         return cls(**kwargs)
     if cls == "units":
         return tuple(_build(UnitSettings, u) for u in data)
@@ -300,87 +403,6 @@ class _Table:
             raise self.error(name, f"unknown key{hint}")
 
 
-def _number(v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise TypeError(f"expected a number, got {type(v).__name__} {v!r}")
-    if not math.isfinite(v):
-        raise ValueError(f"expected a finite number, got {v!r}")
-    return float(v)
-
-
-def _integer(v) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise TypeError(f"expected an integer, got {type(v).__name__} {v!r}")
-    return v
-
-
-def _string(v) -> str:
-    if not isinstance(v, str):
-        raise TypeError(f"expected a string, got {type(v).__name__} {v!r}")
-    return v
-
-
-def _boolean(v) -> bool:
-    if not isinstance(v, bool):
-        raise TypeError(f"expected true or false, got {v!r}")
-    return v
-
-
-def _choice(*options):
-    """A string among ``options``; given one StrEnum class, its members (and the member is returned)."""
-    enum = options[0] if len(options) == 1 and isinstance(options[0], type) and issubclass(options[0], StrEnum) else None
-    names = tuple(options[0]) if enum else options
-
-    def parse(v):
-        v = _string(v)
-        if v not in names:
-            raise ValueError(f"{v!r} is not one of {', '.join(names)}")
-        return enum(v) if enum else v
-
-    return parse
-
-
-def _list_of(item, length: int | None = None):
-    def parse(v):
-        if not isinstance(v, list):
-            raise TypeError(f"expected a list, got {type(v).__name__}")
-        if length is not None and len(v) != length:
-            raise ValueError(f"expected {length} values, got {len(v)}")
-        return tuple(item(x) for x in v)
-
-    return parse
-
-
-def _svd_cutoff(v):
-    if v == "auto":
-        return None
-    lo, hi = _list_of(_integer, 2)(v)
-    if not 0 <= lo < hi:
-        raise ValueError(f'expected "auto" or [first kept, first dropped] with 0 <= first < second, got {list(v)!r}')
-    return (lo, hi)
-
-
-def _unit_volume(v):
-    v = _list_of(lambda x: x)(v)
-    if len(v) != 2 or _string(v[0]) not in UNIT_NAMES:
-        raise ValueError(f'expected ["A"|"B", volume], got {list(v)!r}')
-    return (v[0], _integer(v[1]))
-
-
-def _unit_volume_s(v):
-    v = _list_of(lambda x: x)(v)
-    if len(v) != 3 or _string(v[0]) not in UNIT_NAMES or not 0 < _number(v[2]) <= 60:
-        raise ValueError(f'expected ["A"|"B", volume, seconds (0..60)], got {list(v)!r}')
-    return (v[0], _integer(v[1]), _number(v[2]))
-
-
-def _unit_volume_n(v):
-    v = _list_of(lambda x: x)(v)
-    if len(v) != 3 or _string(v[0]) not in UNIT_NAMES:
-        raise ValueError(f'expected ["A"|"B", volume, n_volumes], got {list(v)!r}')
-    return (v[0], _integer(v[1]), _integer(v[2]))
-
-
 def load_config(path: str | Path) -> SessionConfig:
     """Read and validate a session config file (TOML)."""
     path = Path(path)
@@ -414,36 +436,116 @@ def resolve_config(arg: str | Path) -> Path:
 
 
 def parse_config(text: str, source: str = "<config>") -> SessionConfig:
+    """A session config from TOML text: each table read by its own function below."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
     root = _Table(raw, "", source)
     root.finish(allowed_extra=TABLES)  # before any table is read: a misspelt table must not pass for a missing one
+    name, volumes = _session(root.table("session"))
+    probe_settings = _probe(root.table("probe"))
+    sequence, receive = _sequence(root.table("sequence"), root.table("receive"), probe_settings)
+    cfg = SessionConfig(
+        name=name,
+        volumes=volumes,
+        probe=probe_settings,
+        sequence=sequence,
+        receive=receive,
+        units=_units(root, probe_settings.elements),
+        sim=_settings(root.table("sim"), SimSettings),
+        processing=_settings(root.table("processing"), ProcessingSettings),
+        network=_network(root.table("network")),
+        recording=_settings(root.table("recording"), RecordingSettings),
+        faults=_settings(root.table("faults"), FaultSettings),
+        link=_settings(root.table("link"), LinkSettings),
+    )
+    root.finish()
+    validate(cfg, source)
+    return cfg
 
-    t = root.table("session")
+
+def _reader(hint) -> Callable:
+    """How a key's value is read, from its field's type."""
+    if hint in _READERS:
+        return _READERS[hint]
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is types.UnionType and type(None) in args:  # X | None: None is its default
+        (inner,) = (a for a in args if a is not type(None))
+        return _reader(inner)
+    if isinstance(hint, type) and issubclass(hint, StrEnum):
+        return _choice(hint)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return _list_of(_reader(args[0]))
+    if origin is tuple and len(set(args)) == 1:
+        return _list_of(_reader(args[0]), len(args))
+    raise TypeError(f"no config reader for a {hint}")
+
+
+_READERS: dict[Any, Callable] = {
+    float: _number,
+    int: _integer,
+    bool: _boolean,
+    str: _string,
+    tuple[tuple[str, int], ...]: _list_of(_unit_volume),
+    tuple[tuple[str, int, int], ...]: _list_of(_unit_volume_n),
+    tuple[tuple[str, int, float], ...]: _list_of(_unit_volume_s),
+    dict[str, float]: lambda d: {_choice(*UNIT_NAMES)(k): _number(v) for k, v in _table(d).items()},
+}
+
+
+def _settings(t: _Table, cls, given: dict | None = None, defaults: dict | None = None):
+    """The settings dataclass ``cls`` from table ``t``: a key per field, of the same name,
+    read by the field's type (or its :func:`setting`'s ``read``), checked by its setting's
+    rule, and defaulting to the field's default (or to ``defaults``; a field with neither
+    is a required key). ``given`` fields are set by the caller, not keys."""
+    given, defaults = given or {}, defaults or {}
+    hints = typing.get_type_hints(cls)
+    values = dict(given)
+    for f in dataclasses.fields(cls):
+        if f.name in given:
+            continue
+        if f.name in defaults:
+            default = defaults[f.name]
+        elif f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = ...
+        rule = f.metadata
+        values[f.name] = t.get(f.name, rule.get("read") or _reader(hints[f.name]), default, rule.get("check"), rule.get("why", ""))
+    t.finish()
+    return cls(**values)
+
+
+def _session(t: _Table) -> tuple[str, int]:
     name = t.get("name", _string, check=SESSION_NAME.fullmatch, why="letters, digits, '-' and '_' only (it is a zenoh key)")
     volumes = t.get("volumes", _integer, check=lambda v: v > 0)
     t.finish()
+    return name, volumes
 
-    t = root.table("probe")
+
+# [probe], [sequence] and [receive] default to the paper's probe and sequence here, not in
+# their dataclasses: a recording must state every field of those (a config frame missing
+# the pitch is refused, not given one), and they hold derived values (radians, the window).
+def _probe(t: _Table) -> ProbeSettings:
     pitch = t.get("pitch_m", _number, 3.0e-4, lambda v: 0 < v < 0.01)
     grid = t.get("grid", _list_of(_integer, 2), (32, 32), lambda g: g[0] > 0 and g[1] > 0)
-    f0 = t.get("center_frequency_hz", _number, 3.7e6, lambda v: 1e5 <= v <= 1e8)
     layout = t.get("layout", _choice(Layout), Layout.ELEMENTS if "elements" in t.data else Layout.SPIRAL)
-    if layout == "spiral" and "elements" in t.data:
+    if layout == Layout.SPIRAL and "elements" in t.data:
         raise t.error("elements", 'given together with layout = "spiral": choose one (layout = "elements" to use the list)')
-    if layout == "elements":
+    if layout == Layout.ELEMENTS:
         elements = t.get("elements", _list_of(_integer))
         problem = _element_problem(elements, N_ELEMENTS, grid)  # checked now: the split and the window need them
         if problem:
             raise t.error("elements", problem)
     else:
         elements = tuple(int(e) for e in probe.spiral_layout(N_ELEMENTS, grid))
-    probe_settings = ProbeSettings(
+    settings = ProbeSettings(
         pitch_m=pitch,
         grid=grid,
-        center_frequency_hz=f0,
+        center_frequency_hz=t.get("center_frequency_hz", _number, 3.7e6, lambda v: 1e5 <= v <= 1e8),
         elements=elements,
         max_voltage_v=t.get("max_voltage_v", _number, 50.0, lambda v: v > 0),
         element_width_m=t.get("element_width_m", _number, 0.9 * pitch, lambda v: 0 < v <= pitch),
@@ -451,8 +553,11 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         max_prf_hz=t.get("max_prf_hz", _number, ProbeSettings.max_prf_hz, lambda v: v > 0),
     )
     t.finish()
+    return settings
 
-    t = root.table("sequence")
+
+def _sequence(t: _Table, r: _Table, probe_settings: ProbeSettings) -> tuple[SequenceSettings, ReceiveSettings]:
+    """[sequence] and [receive]: the receive window (start, samples) follows from both."""
     angles_deg = t.get("angles_deg", _list_of(_list_of(_number, 2)), tuple((ax, ay) for ax in (-10.0, 0.0, 10.0) for ay in (-10.0, 0.0, 10.0)))
     if not angles_deg:
         raise t.error("angles_deg", "needs at least one transmit")
@@ -461,149 +566,52 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
     voltage = t.get("voltage_v", _number, 30.0, lambda v: v > 0)
     c = t.get("sound_speed_m_s", _number, 1540.0, lambda v: 1000 <= v <= 2000)
     t.finish()
+    receive = ReceiveSettings(
+        fs_hz=r.get("fs_hz", _number, MASTER_CLOCK_HZ / 5, lambda v: v > 0),
+        depth_m=r.get("depth_m", _list_of(_number, 2), (0.005, 0.035), lambda d: 0 <= d[0] < d[1] <= 0.3),
+        half_width_m=r.get("half_width_m", _number, 7.2e-3, lambda v: 0 < v <= 0.05),
+    )
+    r.finish()
     angles_rad = tuple((math.radians(ax), math.radians(ay)) for ax, ay in angles_deg)
-
-    t = root.table("receive")
-    fs = t.get("fs_hz", _number, MASTER_CLOCK_HZ / 5, lambda v: v > 0)
-    depth = t.get("depth_m", _list_of(_number, 2), (0.005, 0.035), lambda d: 0 <= d[0] < d[1] <= 0.3)
-    half_width = t.get("half_width_m", _number, 7.2e-3, lambda v: 0 < v <= 0.05)
-    t.finish()
-    receive = ReceiveSettings(fs_hz=fs, depth_m=depth, half_width_m=half_width)
-
+    f0 = probe_settings.center_frequency_hz
     t0, n_samples = _receive_window(probe_settings, angles_rad, f0, cycles, c, receive)
-    sequence = SequenceSettings(angles_rad, prf, cycles, f0, voltage, c, fs, t0, n_samples)
+    sequence = SequenceSettings(
+        angles_rad=angles_rad,
+        prf_hz=prf,
+        pulse_cycles=cycles,
+        center_frequency_hz=f0,
+        voltage_v=voltage,
+        sound_speed_m_s=c,
+        fs_hz=receive.fs_hz,
+        t0_s=t0,
+        n_samples=n_samples,
+    )
+    return sequence, receive
 
-    units_raw = raw.get("units", {})
+
+def _units(root: _Table, elements: tuple[int, ...]) -> tuple[UnitSettings, ...]:
+    """[units.A] and [units.B]; a unit's elements default to its half of the array."""
+    units_raw = root.data.get("units", {})
     root.used.add("units")
     if not isinstance(units_raw, dict) or set(units_raw) - set(UNIT_NAMES):
-        raise ConfigError("units", f"expected tables [units.A] and [units.B], got {sorted(units_raw) if isinstance(units_raw, dict) else units_raw!r}", source)
-    default_split = probe.split_between_units(np.asarray(elements))
+        raise ConfigError("units", f"expected tables [units.A] and [units.B], got {sorted(units_raw) if isinstance(units_raw, dict) else units_raw!r}", root.source)
+    halves = probe.split_between_units(np.asarray(elements))
     units = []
-    for k, uname in enumerate(UNIT_NAMES):
-        if uname not in units_raw:
-            raise ConfigError(f"units.{uname}", "missing: a session has two units, A and B", source)
-        t = _Table(units_raw[uname], f"units.{uname}", source)
-        role = t.get("role", _choice(Role))
-        backend = t.get("backend", _choice(Backend), Backend.SIM)
-        serial = t.get("serial", _string, None)
-        if backend == Backend.USB and serial is None:
+    for half, name in zip(halves, UNIT_NAMES, strict=True):
+        if name not in units_raw:
+            raise ConfigError(f"units.{name}", "missing: a session has two units, A and B", root.source)
+        t = _Table(units_raw[name], f"units.{name}", root.source)
+        unit = _settings(t, UnitSettings, given={"name": name}, defaults={"elements": tuple(int(e) for e in half)})
+        if unit.backend == Backend.USB and unit.serial is None:
             raise t.error("serial", 'required for backend = "usb" (the unit is found by its serial number)')
-        virtual = t.get("virtual_device", _boolean, False)
-        if virtual and backend != Backend.USB:
+        if unit.virtual_device and unit.backend != Backend.USB:
             raise t.error("virtual_device", 'applies to backend = "usb" only (it stands in for the hardware at the USB boundary)')
-        if "elements" in t.data:
-            unit_elements = t.get("elements", _list_of(_integer))
-        else:
-            unit_elements = tuple(int(e) for e in default_split[k])
-        units.append(
-            UnitSettings(
-                name=uname,
-                role=role,
-                backend=backend,
-                elements=unit_elements,
-                serial=serial,
-                clock_offset_ns=t.get("clock_offset_ns", _number, 0.0),
-                clock_drift_ppm=t.get("clock_drift_ppm", _number, 0.0, lambda v: abs(v) < 1e4),
-                virtual_device=virtual,
-            )
-        )
-        t.finish()
-    t = root.table("sim")
-    d = SimSettings()  # the defaults live in the dataclass
-    sim = SimSettings(
-        scene=t.get("scene", _choice(Scene), d.scene),
-        points_m=t.get("points_m", _list_of(_list_of(_number, 3)), d.points_m),
-        motion=t.get("motion", _choice(ProbeMotion), d.motion),
-        motion_peak_m=t.get("motion_peak_m", _number, d.motion_peak_m, lambda v: 0 <= v < 0.01),
-        snr_db=t.get("snr_db", _number, d.snr_db, lambda v: -20 <= v <= 90, why="int16 holds about 90 dB"),
-        seed=t.get("seed", _integer, d.seed),
-        bubble_model=t.get("bubble_model", _choice(BubbleModel), d.bubble_model),
-        bubble_gain_db=t.get("bubble_gain_db", _number, d.bubble_gain_db, lambda v: -40 <= v <= 60),
-        speckle_density_per_mm3=t.get("speckle_density_per_mm3", _number, d.speckle_density_per_mm3, lambda v: 0 <= v <= 100),
-        pacing=t.get("pacing", _choice(Pacing), d.pacing),
-        cache_dir=t.get("cache_dir", _string, d.cache_dir),
-        loop_volumes=t.get("loop_volumes", _integer, d.loop_volumes, lambda v: v >= 0),
-    )
-    t.finish()
-
-    t = root.table("processing")
-    d = ProcessingSettings()
-    bounds = _list_of(_number, 2)
-    increasing = lambda b: b[0] < b[1]  # noqa: E731
-    processing = ProcessingSettings(
-        enabled=t.get("enabled", _boolean, d.enabled),
-        backend=t.get("backend", _choice(ComputeBackend), d.backend),
-        roi_x_m=t.get("roi_x_m", bounds, None, increasing),
-        roi_y_m=t.get("roi_y_m", bounds, None, increasing),
-        roi_z_m=t.get("roi_z_m", bounds, None, lambda b: 0 < b[0] < b[1]),
-        voxel_m=t.get("voxel_m", _list_of(_number, 3), d.voxel_m, lambda v: all(1e-6 <= x <= 1e-2 for x in v)),
-        f_number=t.get("f_number", _number, d.f_number, lambda v: 0 < v <= 10),
-        motion=t.get("motion", _choice(MotionCorrection), d.motion),
-        ffd_every=t.get("ffd_every", _integer, d.ffd_every, lambda v: v >= 1),
-        clutter=t.get("clutter", _choice(Clutter), d.clutter),
-        svd_ensemble=t.get("svd_ensemble", _integer, d.svd_ensemble, lambda v: 8 <= v <= 1024),
-        svd_cutoff=t.get("svd_cutoff", _svd_cutoff, None),
-        sr_voxel_m=t.get("sr_voxel_m", _number, d.sr_voxel_m, lambda v: 1e-6 <= v <= 1e-3),
-        echo_delay_s=t.get("echo_delay_s", _number, d.echo_delay_s, lambda v: -1e-6 <= v <= 1e-6),
-    )
-    t.finish()
-
-    network = _network(root.table("network"))
-
-    t = root.table("recording")
-    d = RecordingSettings()
-    recording = RecordingSettings(
-        compression=t.get("compression", _choice(Compression), d.compression),
-        flush_interval_s=t.get("flush_interval_s", _number, d.flush_interval_s, lambda v: 0.05 <= v <= 3600),
-    )
-    t.finish()
-
-    t = root.table("link")
-    d = LinkSettings()
-    link = LinkSettings(
-        mode=t.get("mode", _choice(LinkMode), d.mode),
-        bandwidth_bytes_s=t.get("bandwidth_bytes_s", _number, d.bandwidth_bytes_s, lambda v: v > 0),
-        memory_bytes=t.get("memory_bytes", _number, d.memory_bytes, lambda v: v > 0),
-    )
-    t.finish()
-
-    t = root.table("faults")
-    faults = FaultSettings(
-        drop=t.get("drop", _list_of(_unit_volume), ()),
-        corrupt=t.get("corrupt", _list_of(_unit_volume), ()),
-        slave_missed_triggers=t.get("slave_missed_triggers", _list_of(_integer), ()),
-        late=t.get("late", _list_of(_unit_volume_n), ()),
-        stall=t.get("stall", _list_of(_unit_volume), ()),
-        disconnect=t.get("disconnect", _list_of(_unit_volume), ()),
-        replug=t.get("replug", _list_of(_unit_volume_s), ()),
-        overheat=t.get("overheat", _list_of(_unit_volume), ()),
-        drift_ppm=t.get("drift_ppm", lambda d: {_choice(*UNIT_NAMES)(k): _number(v) for k, v in _table(d).items()}, {}),
-    )
-    t.finish()
-    root.finish()
-
-    cfg = SessionConfig(name, volumes, probe_settings, sequence, receive, tuple(units), sim, processing, network, recording, faults, link)
-    validate(cfg, source)
-    return cfg
-
-
-def _existing_file(v) -> str:
-    path = _string(v)
-    if not Path(path).is_file():
-        raise ValueError(f"{path!r}: no such file")
-    return path
+        units.append(unit)
+    return tuple(units)
 
 
 def _network(t: _Table) -> NetworkSettings:
-    files = {k: t.get(k, _existing_file, None) for k in ("password_file", "users_file", "tls_ca", "tls_certificate", "tls_private_key")}
-    network = NetworkSettings(
-        listen=t.get("listen", _list_of(_string), ()),
-        connect=t.get("connect", _list_of(_string), ()),
-        user=t.get("user", _string, None),
-        stale_s=t.get("stale_s", _number, NetworkSettings.stale_s, lambda v: 0.5 <= v <= 3600),
-        **files,
-    )
-    t.finish()
+    network = _settings(t, NetworkSettings)
     if (network.user is None) != (network.password_file is None) or (network.user is not None and network.users_file is None):
         raise t.error("user", "user, password_file and users_file go together (zenoh user/password authentication)")
     tls = [network.tls_ca, network.tls_certificate, network.tls_private_key]
@@ -622,12 +630,6 @@ def load_network(path: str | Path) -> NetworkSettings:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
     return _network(_Table(raw, "", source).table("network"))
-
-
-def _table(v) -> dict:
-    if not isinstance(v, dict):
-        raise TypeError(f"expected a table, got {type(v).__name__}")
-    return v
 
 
 def _element_problem(elements: tuple[int, ...], count: int, grid) -> str | None:

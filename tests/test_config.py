@@ -9,6 +9,7 @@ code cannot cancel out against the same mistake in its test.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -20,7 +21,8 @@ import numpy as np
 import pytest
 
 from acquisition.cli import main
-from acquisition.config import ConfigError, SessionConfig, load_config, parse_config
+from acquisition.config import ConfigError, NetworkSettings, ProcessingSettings, RecordingSettings, SessionConfig, load_config, parse_config
+from drivers.unit.settings import FaultSettings, LinkSettings, SimSettings, UnitSettings
 
 CONFIGS = Path(__file__).resolve().parents[1] / "acquisition" / "configs"
 MASTER_CLOCK_HZ = 78.125e6  # ULA-OP 256 sampling clock
@@ -488,6 +490,7 @@ def _add(d, *path):
         lambda d: d["sequence"].update(n_samples=512),
         lambda d: d["sequence"].update(angles_rad=[[0.5, 0.0]]),
         lambda d: d["units"][1].update(elements=d["units"][0]["elements"]),
+        lambda d: d["processing"].update(motion="wobble"),
     ],
     ids=[
         "missing-volumes",
@@ -502,6 +505,7 @@ def _add(d, *path):
         "window-tampered",
         "steered-too-far",
         "units-overlap",
+        "not-a-choice",
     ],
 )
 def test_from_dict_of_a_damaged_dict_raises_config_error(paper, damage):
@@ -605,3 +609,28 @@ def test_replug_and_overheat_faults_parse_and_bad_ones_are_named(validate):
     cfg = parse_config(shipped("quick") + '\n[faults]\nreplug = [["B", 3, 0.5]]\noverheat = [["A", 4]]\n')
     assert cfg.faults.replug == (("B", 3, 0.5),) and cfg.faults.overheat == (("A", 4),)
     assert_rejected(validate(shipped("quick") + '\n[faults]\nreplug = [["B", 3]]\n'), "faults.replug")
+
+
+@pytest.mark.parametrize(
+    "table, cls",
+    [
+        ("units.A", UnitSettings),
+        ("sim", SimSettings),
+        ("processing", ProcessingSettings),
+        ("network", NetworkSettings),
+        ("recording", RecordingSettings),
+        ("link", LinkSettings),
+        ("faults", FaultSettings),
+    ],
+)
+def test_docs_config_md_describes_every_key_read_from_a_settings_class(table, cls):
+    """Those tables are read field by field (a new key is its field): each key must be in
+    its section of docs/config.md too."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "config.md").read_text()
+    sections = re.split(r"^## ", doc, flags=re.M)
+    (section,) = [s for s in sections if f"[{table}]" in s.split("\n", 1)[0]]
+    prefix = table.split(".")[0]
+    for f in dataclasses.fields(cls):
+        if cls is UnitSettings and f.name == "name":
+            continue  # the table's own name
+        assert f"`{f.name}`" in section or f"`{prefix}.{f.name}`" in section, f"{table}.{f.name}"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import re
 from pathlib import Path
 
@@ -325,16 +326,23 @@ def test_spec_lists_every_event_code(spec):
 
 # ------------------------------------------------------------------ the config
 def _config_keys() -> set[str]:
-    """Every key the config parser reads: ``t.get("key", ...)``, and the names it loops over
-    (``for k in ("password_file", ...)``)."""
+    """Every key the config parser reads: ``t.get("key", ...)`` (or ``r.get``), and every
+    field of a settings class it reads whole (``_settings(t, SimSettings)``), less the
+    fields it is given (a unit's ``name``)."""
+    import acquisition.config as config
+
     tree = ast.parse((ROOT / "acquisition" / "config.py").read_text(encoding="utf-8"))
     keys = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "get" and getattr(node.func.value, "id", None) == "t":
+        if not isinstance(node, ast.Call):
+            continue
+        if getattr(node.func, "attr", None) == "get" and getattr(node.func.value, "id", None) in ("t", "r"):
             if node.args and isinstance(node.args[0], ast.Constant):
                 keys.add(node.args[0].value)
-        elif isinstance(node, ast.comprehension) and isinstance(node.iter, ast.Tuple):
-            keys |= {e.value for e in node.iter.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)}
+        elif getattr(node.func, "id", None) == "_settings":
+            given = next((kw.value for kw in node.keywords if kw.arg == "given"), None)
+            skip = {k.value for k in given.keys} if isinstance(given, ast.Dict) else set()
+            keys |= {f.name for f in dataclasses.fields(getattr(config, node.args[1].id))} - skip
     return keys
 
 

@@ -1,12 +1,15 @@
 """What a unit (and its simulator) is told to do: frozen, validated, SI units.
 
 These are built once from the session config (``acquisition.config``) and are all the
-driver layer ever sees; nothing here parses files.
+driver layer ever sees; nothing here parses files. A field made with :func:`setting` also
+says which values its config key takes (``acquisition.config`` reads every key of a table
+by its field's type, default and rule).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import MISSING, dataclass, field
 from enum import StrEnum
 
 import numpy as np
@@ -15,6 +18,13 @@ from processing import acoustics, probe
 
 MASTER_CLOCK_HZ = 78.125e6  # ULA-OP 256 sampling clock; receive rates are this / integer
 CHANNELS_PER_UNIT = 256
+
+
+def setting(default=MISSING, *, check: Callable | None = None, why: str = "", factory=MISSING, read: Callable | None = None):
+    """A settings field with its config key's rule: ``check`` (value -> bool) is the range
+    it must fall in (``why`` says why, in the error), ``read`` replaces the reader its type
+    implies."""
+    return field(default=default, default_factory=factory, metadata={"check": check, "why": why, "read": read})
 
 
 # The choices of the unit and simulator settings. StrEnum members are their strings (in
@@ -123,15 +133,15 @@ class SequenceSettings:
         return acoustics.wavelength_m(self.center_frequency_hz, self.sound_speed_m_s)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class UnitSettings:
     name: str  # "A" or "B"
     role: Role
-    backend: Backend
+    backend: Backend = Backend.SIM
     elements: tuple[int, ...]  # 256 grid indices: channel c drives elements[c]
     serial: str | None = None
     clock_offset_ns: float = 0.0  # this unit's clock minus the master's at the session start
-    clock_drift_ppm: float = 0.0  # rate error of this unit's clock against the master's
+    clock_drift_ppm: float = setting(0.0, check=lambda v: abs(v) < 1e4)  # rate error of this unit's clock against the master's
     virtual_device: bool = False  # backend "usb" only: a virtual device stands in for the unit
 
     @property
@@ -154,14 +164,14 @@ class SimSettings:
     scene: Scene = Scene.POINTS
     points_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.02),)
     motion: ProbeMotion = ProbeMotion.NONE
-    motion_peak_m: float = 384e-6  # peak displacement of the field centre over 1 s
-    snr_db: float = 40.0  # peak channel amplitude of volume 0 over the noise RMS
+    motion_peak_m: float = setting(384e-6, check=lambda v: 0 <= v < 0.01)  # peak displacement of the field centre over 1 s
+    snr_db: float = setting(40.0, check=lambda v: -20 <= v <= 90, why="int16 holds about 90 dB")  # peak channel amplitude of volume 0 over the noise RMS
     seed: int = 1
     bubble_model: BubbleModel = BubbleModel.MARMOTTANT
-    bubble_gain_db: float = 20.0  # bubble echo peak over a unit tissue scatterer's
-    speckle_density_per_mm3: float = 6.0
+    bubble_gain_db: float = setting(20.0, check=lambda v: -40 <= v <= 60)  # bubble echo peak over a unit tissue scatterer's
+    speckle_density_per_mm3: float = setting(6.0, check=lambda v: 0 <= v <= 100)
     pacing: Pacing = Pacing.REALTIME
-    loop_volumes: int = 0  # > 0: render only this many volumes and play them in a loop (long soak sessions)
+    loop_volumes: int = setting(0, check=lambda v: v >= 0)  # > 0: render only this many volumes and play them in a loop (long soak sessions)
     cache_dir: str | None = None  # default: $ULAOP_CACHE or ~/.cache/ulaop-stream
 
 
@@ -180,7 +190,7 @@ class FaultSettings:
     disconnect: tuple[tuple[str, int], ...] = ()  # the unit vanishes at that volume, for good
     replug: tuple[tuple[str, int, float], ...] = ()  # (unit, volume, s): link down that long, then back
     overheat: tuple[tuple[str, int], ...] = ()  # the unit overheats at that volume and stops
-    drift_ppm: dict = field(default_factory=dict)  # extra clock drift per unit
+    drift_ppm: dict[str, float] = field(default_factory=dict)  # extra clock drift per unit
 
 
 MODES = (LinkMode.STREAM, LinkMode.BURST)  # what a unit runs in (auto chooses one)
@@ -192,8 +202,8 @@ class LinkSettings:
     unit's data rate) or ``burst`` (the session into on-board memory, downloaded after)."""
 
     mode: LinkMode = LinkMode.AUTO
-    bandwidth_bytes_s: float = 4.0e8  # sustained bulk-IN rate per unit (USB 3.0 in practice)
-    memory_bytes: float = 8.0e10  # a ULA-OP 256's on-board acquisition memory
+    bandwidth_bytes_s: float = setting(4.0e8, check=lambda v: v > 0)  # sustained bulk-IN rate per unit (USB 3.0 in practice)
+    memory_bytes: float = setting(8.0e10, check=lambda v: v > 0)  # a ULA-OP 256's on-board acquisition memory
 
     def choose(self, rate_bytes_s: float, session_bytes: float) -> LinkMode:
         """The mode for a unit producing ``rate_bytes_s`` and ``session_bytes`` in all

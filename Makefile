@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench stress clean
+.PHONY: demo test bench stress clean gpu-wheels
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,13 @@ test: $(STAMP)
 # Not part of test: the zenoh-session tests ten times in a row in a fresh clone (.ci/stress).
 stress:
 	.ci/stress
+
+# What tests/bench/gpu_check.sh needs on a GPU image that lacks it, as wheels for that
+# image's Python (3.12 on the lab's CUDA image), into .whl/ (git-ignored) to carry along.
+GPU_PYTHON_VERSION ?= 3.12
+gpu-wheels:
+	$(PYTHON) -m pip download --quiet --no-deps --only-binary=:all: --python-version $(GPU_PYTHON_VERSION) --implementation cp \
+		--platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl "isal>=1.6"
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m slow tests/bench

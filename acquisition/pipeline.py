@@ -22,6 +22,7 @@ import numpy as np
 
 from acquisition.config import Clutter, MotionCorrection, SessionConfig, processing_box
 from processing import clutter, localization, motion
+from processing.backends import resolve_backend
 from processing.beamform import VolumeGrid, beamform_rf, bmode_db
 from processing.transforms import apply_pose, invert_pose
 from recordings import tables
@@ -73,7 +74,7 @@ class Pipeline:
     def __init__(self, cfg: SessionConfig, backend: str | None = None):
         self.cfg = cfg
         self.grid = processing_grid(cfg)
-        self.backend = backend or cfg.processing.backend
+        self.backend = resolve_backend(backend or cfg.processing.backend)  # "auto" settled once, a missing GPU said at once
         self.tracker: motion.MotionTracker | None = None
         self._ensemble: list[_Member] = []
         self._ffd: motion.FfdResult | None = None

@@ -34,6 +34,7 @@ from acquisition.pipeline import Pipeline
 from acquisition.priority import lower_this_thread
 from acquisition.status import ProcessingCounters
 from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
+from processing.backends import backend_description
 from recordings import frame, topics
 
 log = logging.getLogger(__name__)
@@ -120,6 +121,7 @@ class ProcessingNode:
         self._subs = [z.declare_subscriber(k, self._on_rf) for k in sorted(rf_keys)]
         # a status sent before the recorder's subscription reaches us would show as a loss
         self.node.wait_for_recorder(recorder_wait_s)
+        self.node.event("info", "compute_backend", f"beamforming on {backend_description(self.pipeline.backend)}")
         self.node.state = "running"
         self.node.publish_status(force=True)
         self._worker = self.node.thread(self._work, "processing")

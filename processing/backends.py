@@ -1,5 +1,5 @@
-"""Where the numerical kernels run: the CPU (numba) or a GPU (CuPy). A module of its own,
-light to import: the config validates the choice without loading the kernels."""
+"""Where the numerical kernels run: the CPU (numba) or a GPU (numba-cuda, CuPy). A module of
+its own, light to import: the config validates the choice without loading the kernels."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from functools import cache
 class ComputeBackend(StrEnum):
     AUTO = "auto"  # the GPU where one is usable, else the CPU
     CPU = "cpu"  # numba
-    CUDA = "cuda"  # CuPy
+    CUDA = "cuda"  # numba-cuda kernels, CuPy's demodulation
 
 
 BACKENDS = tuple(ComputeBackend)
@@ -18,12 +18,23 @@ BACKENDS = tuple(ComputeBackend)
 
 @cache
 def cuda_available() -> bool:
-    """Whether the ``cuda`` backend can run here (CuPy installed and a device present)."""
+    """Whether the ``cuda`` backend can run here on a GPU: numba-cuda and CuPy installed
+    and a device present (numba's CUDA simulator does not count)."""
     try:
+        import cupy  # noqa: F401 - the demodulation's
+
         from processing import beamform_cuda
     except ImportError:
         return False
     return beamform_cuda.available()
+
+
+def cuda_emulated() -> bool:
+    """Whether ``cuda`` runs its kernels in numba's CPU simulator (``NUMBA_ENABLE_CUDASIM=1``,
+    for tests where no GPU is): asked for by name only, never chosen by ``auto``."""
+    import numba
+
+    return bool(numba.config.ENABLE_CUDASIM)
 
 
 def resolve_backend(backend: str) -> str:
@@ -32,6 +43,15 @@ def resolve_backend(backend: str) -> str:
         raise ValueError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
     if backend == ComputeBackend.AUTO:
         return ComputeBackend.CUDA if cuda_available() else ComputeBackend.CPU
-    if backend == ComputeBackend.CUDA and not cuda_available():
-        raise ValueError("backend: 'cuda' needs CuPy (pip install '.[gpu]') and an NVIDIA GPU; none found")
+    if backend == ComputeBackend.CUDA and not (cuda_available() or cuda_emulated()):
+        raise ValueError("backend: 'cuda' needs numba-cuda and CuPy (pip install '.[gpu-cuda12]' or '.[gpu-cuda13]') and an NVIDIA GPU; none found")
     return backend
+
+
+def backend_description(backend: str) -> str:
+    """What a resolved backend runs on, for the operator: "cpu (numba)", "cuda (NVIDIA ...)"."""
+    if backend != ComputeBackend.CUDA:
+        return "cpu (numba)"
+    from processing import beamform_cuda
+
+    return f"cuda ({beamform_cuda.device_name()})"

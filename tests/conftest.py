@@ -5,8 +5,15 @@ environment for its child processes, and the stopping of any node it left runnin
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
-import pytest
+# Where no NVIDIA device is, the cuda backend's kernels run in numba's CUDA simulator, so
+# the GPU code is tested here too (issue 15). Set before numba is first imported; `auto`
+# never picks the simulator, and a test environment's own setting wins.
+if not any(Path("/dev").glob("nvidia[0-9]*")):
+    os.environ.setdefault("NUMBA_ENABLE_CUDASIM", "1")
+
+import pytest  # noqa: E402
 
 from acquisition.config import SessionConfig, builtin_config_path, load_config
 from acquisition.simulation import session_physics

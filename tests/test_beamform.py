@@ -9,15 +9,17 @@ import pytest
 from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
-from processing.backends import cuda_available, resolve_backend
+from processing.backends import cuda_available, cuda_emulated, resolve_backend
 from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
 
 
-# every backend that can run here; the cuda one skips cleanly without CuPy and a GPU
-BACKENDS = ["cpu", pytest.param("cuda", marks=(pytest.mark.gpu, pytest.mark.skipif(not cuda_available(), reason="no CUDA device (CuPy)")))]
+# every backend that can run here: the cuda kernels on a GPU, or emulated by numba's CUDA
+# simulator where none is (tests/conftest.py sets NUMBA_ENABLE_CUDASIM=1 then)
+CUDA_RUNS = cuda_available() or cuda_emulated()
+BACKENDS = ["cpu", pytest.param("cuda", marks=(pytest.mark.gpu, pytest.mark.skipif(not CUDA_RUNS, reason="no CUDA device (numba-cuda, CuPy) and no emulation")))]
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +67,11 @@ def refined_peak(volume: np.ndarray, grid: VolumeGrid) -> np.ndarray:
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_point_scatterers_come_out_within_a_tenth_of_a_wavelength(paper, point, backend):
     iq, fs_iq, seq = channel_data(paper, [point])
-    h = 0.4e-3
-    grid = VolumeGrid.spanning((point[0] - h, point[0] + h), (point[1] - h, point[1] + h), (point[2] - h, point[2] + h), (21, 21, 41))
+    if backend == "cuda" and cuda_emulated():  # about 0.1 s per voxel emulated: 3 x 3 x 3 voxels, off-centre
+        centre, h, shape = np.asarray(point) + (4e-5, -3e-5, 3e-5), 0.1e-3, (3, 3, 3)
+    else:
+        centre, h, shape = np.asarray(point), 0.4e-3, (21, 21, 41)
+    grid = VolumeGrid.spanning(*((c - h, c + h) for c in centre), shape)
     err = refined_peak(beamform(paper, iq, fs_iq, seq, grid, backend=backend), grid) - np.asarray(point)
     assert np.all(np.abs(err) < WAVELENGTH / 10), f"error {err * 1e6} um"
 
@@ -171,6 +176,8 @@ def test_backend_selection_names_what_is_wrong():
         resolve_backend("opencl")
     assert resolve_backend("cpu") == "cpu"
     assert resolve_backend("auto") == ("cuda" if cuda_available() else "cpu")
-    if not cuda_available():
-        with pytest.raises(ValueError, match="needs CuPy"):
+    if not (cuda_available() or cuda_emulated()):
+        with pytest.raises(ValueError, match="needs numba-cuda and CuPy"):
             resolve_backend("cuda")
+    if cuda_emulated():
+        assert resolve_backend("auto") == "cpu"  # the simulator only when asked for by name

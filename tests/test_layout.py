@@ -48,3 +48,16 @@ def test_drivers_holds_its_three_jobs_as_subpackages():
     loose = sorted(p.name for p in (REPO / "drivers").glob("*.py") if p.name != "__init__.py")
     assert loose == []
     assert {p.name for p in (REPO / "drivers").iterdir() if (p / "__init__.py").exists()} == {"unit", "usb_link", "sim"}
+
+
+def test_an_installed_package_holds_every_subpackage():
+    """A wheel holds what pyproject's setuptools settings find: every package directory of
+    the four layers must be among them (an explicit list once left out drivers.unit)."""
+    import tomllib
+
+    from setuptools import find_packages
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    found = set(find_packages(where=str(REPO), include=include))
+    on_disk = {".".join(p.parent.relative_to(REPO).parts) for top in FIRST_PARTY for p in (REPO / top).rglob("__init__.py")}
+    assert on_disk and on_disk <= found, sorted(on_disk - found)

@@ -17,6 +17,7 @@ from acquisition.config import load_config
 from acquisition.pipeline import processing_grid
 from acquisition.simulation import render
 from acquisition.status import DriverCounters, ProcessingCounters, RecorderCounters
+from processing.backends import backend_description, resolve_backend
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair
 from tests.nodes import SessionWatch, free_endpoint, session_config, slow_config, ulaop, wait_until
@@ -48,6 +49,7 @@ def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env,
     for node, line in (("recorder", "recording session"), ("driver-A", "volume 0 published"), ("driver-B", "volume 0 published"), ("processing", "volume 0 processed")):
         assert any(f"[{node}]" in s and line in s for s in stderr.splitlines()), (node, line)
     assert "started recorder (pid" in stderr
+    assert f"processing: info: compute_backend: beamforming on {backend_description(resolve_backend('auto'))}" in stderr  # "auto" settled, and said
     cfg = load_config(config)
     info = inspect(out)
     assert not info.cut

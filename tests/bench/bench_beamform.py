@@ -1,6 +1,6 @@
 """Beamforming throughput on the fixed workload, against a plain DAS and public peers in the same run.
 
-    python tests/bench/bench_beamform.py [--runs 5] [--backend cpu|cuda] [--no-peers]
+    python tests/bench/bench_beamform.py [--runs 5] [--backend cpu|cuda] [--no-peers] [--grid NX NY NZ]
 
 Workload (issue 4): 512 elements, 9 plane waves, 768 RF samples, grid 48 x 48 x 128
 (x, y in +-7.2 mm, z 10-30 mm), channel data of point targets from the simulator. Reports
@@ -9,6 +9,8 @@ per second, for ours and for the baseline (the textbook loop: per voxel, element
 transmit, the delay, a linear interpolation of the IQ and exp(j 2 pi f0 tau), in
 numba, parallel over voxels), their ratio, and whether both put the targets in the same
 voxel. "ours from RF" adds the demodulation of the block (the processing node's cost).
+``--grid`` changes the voxel counts over the same box (a tiny one for the cuda kernels
+emulated by numba's simulator, ``tests/bench/gpu_check.sh``).
 
 Peers, each skipped with the reason when its import fails (``pip install -e ".[bench]"``),
 each reported with whether every target it images peaks within one voxel of ours:
@@ -41,15 +43,12 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
-from acquisition import messages
 from acquisition.config import builtin_config_path, load_config
-from acquisition.export import array_geometry
 from drivers.sim.simulator import SessionPhysics
-from drivers.unit.interface import Block
 from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
+from processing.backends import backend_description, resolve_backend
 from processing.beamform import VolumeGrid, beamform_rf, das_beamform, rf_to_iq
-from recordings.export import export_uff
 
 TARGETS = ((0.0, 0.0, 0.02), (0.003, -0.002, 0.015), (-0.004, 0.003, 0.026))
 PYMUST_TARGET, PYMUST_ROWS = 1, 8  # off axis, so a steering error would move its peak
@@ -78,8 +77,9 @@ def plain_das(iq, el, dirs, xs, ys, zs, t0, fs_iq, f0, c, out):
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser()
     p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--backend", choices=("cpu", "cuda"), default="cpu", help="ours on the CPU (numba) or the GPU (CuPy)")
+    p.add_argument("--backend", choices=("cpu", "cuda"), default="cpu", help="ours on the CPU (numba) or the GPU (numba-cuda)")
     p.add_argument("--no-peers", action="store_true", help="ours and the plain DAS only (the GPU check)")
+    p.add_argument("--grid", type=int, nargs=3, default=(48, 48, 128), metavar=("NX", "NY", "NZ"), help="voxels over the workload's box (default 48 48 128)")
     args = p.parse_args(argv)
     cfg = load_config(builtin_config_path("paper"))
     seq = cfg.sequence
@@ -89,7 +89,7 @@ def main(argv=None) -> dict:
     iq, fs_iq = rf_to_iq(rf, seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
     demod_s = time.perf_counter() - t
     el, dirs = cfg.probe.element_positions(), seq.directions()
-    grid = VolumeGrid.spanning((-7.2e-3, 7.2e-3), (-7.2e-3, 7.2e-3), (10e-3, 30e-3), (48, 48, 128))
+    grid = VolumeGrid.spanning((-7.2e-3, 7.2e-3), (-7.2e-3, 7.2e-3), (10e-3, 30e-3), tuple(args.grid))
     xs, ys, zs = grid.axes()
     work = grid.shape[0] * grid.shape[1] * grid.shape[2] * len(el) * len(dirs)
 
@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
 
     results = {}
     peaks = {}
-    print(f"ours on {args.backend}")
+    print(f"ours on {backend_description(resolve_backend(args.backend))}, grid {' x '.join(map(str, grid.shape))}")
     for name, fn, runs in (("ours", ours, args.runs), ("ours from RF", ours_from_rf, args.runs), ("plain numba DAS", baseline, min(args.runs, 3))):
         med, vol = _median_time(fn, runs)
         results[name], peaks[name] = med, _peaks(vol, zs)
@@ -167,6 +167,11 @@ def _vbeam(cfg, phys, grid: VolumeGrid, runs: int):
     from vbeam.beamformers import get_das_beamformer
     from vbeam.data_importers import import_pyuff
     from vbeam.scan import linear_scan
+
+    from acquisition import messages  # here, not above: the GPU check runs without zenoh and mcap
+    from acquisition.export import array_geometry
+    from drivers.unit.interface import Block
+    from recordings.export import export_uff
 
     seq = cfg.sequence
     data = phys.render(0)

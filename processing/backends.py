@@ -1,5 +1,5 @@
-"""Where the numerical kernels run: the CPU (numba) or a GPU (numba-cuda, CuPy). A module of
-its own, light to import: the config validates the choice without loading the kernels."""
+"""Where the numerical kernels run: the CPU (numba) or a GPU (numba-cuda). A module of its
+own, light to import: the config validates the choice without loading the kernels."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from functools import cache
 class ComputeBackend(StrEnum):
     AUTO = "auto"  # the GPU where one is usable, else the CPU
     CPU = "cpu"  # numba
-    CUDA = "cuda"  # numba-cuda kernels, CuPy's demodulation
+    CUDA = "cuda"  # numba-cuda
 
 
 BACKENDS = tuple(ComputeBackend)
@@ -18,11 +18,9 @@ BACKENDS = tuple(ComputeBackend)
 
 @cache
 def cuda_available() -> bool:
-    """Whether the ``cuda`` backend can run here on a GPU: numba-cuda and CuPy installed
-    and a device present (numba's CUDA simulator does not count)."""
+    """Whether the ``cuda`` backend can run here on a GPU: numba-cuda installed and a
+    device present (numba's CUDA simulator does not count)."""
     try:
-        import cupy  # noqa: F401 - the demodulation's
-
         from processing import beamform_cuda
     except ImportError:
         return False
@@ -44,7 +42,7 @@ def resolve_backend(backend: str) -> str:
     if backend == ComputeBackend.AUTO:
         return ComputeBackend.CUDA if cuda_available() else ComputeBackend.CPU
     if backend == ComputeBackend.CUDA and not (cuda_available() or cuda_emulated()):
-        raise ValueError("backend: 'cuda' needs numba-cuda and CuPy (pip install '.[gpu-cuda12]' or '.[gpu-cuda13]') and an NVIDIA GPU; none found")
+        raise ValueError("backend: 'cuda' needs numba-cuda (pip install '.[gpu-cuda12]' or '.[gpu-cuda13]') and an NVIDIA GPU; none found")
     return backend
 
 

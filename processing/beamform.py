@@ -18,9 +18,10 @@ element's IQ row stays in cache while its column is summed.
 Arrays: IQ [n_tx, n_el, n_iq] complex64 at ``t0_s + k / fs_iq_hz``; volumes [nx, ny, nz]
 (SPEC section 1: z fastest) on a :class:`VolumeGrid`.
 
-Backends: ``"cpu"`` (numba, below), ``"cuda"`` (CuPy raw kernel in
-:mod:`processing.beamform_cuda`, the optional ``gpu`` extra) and ``"auto"``, which takes
-the GPU when CuPy finds one. Both compute the same sums in float32.
+Backends: ``"cpu"`` (numba, below), ``"cuda"`` (the same kernels in numba-cuda,
+:mod:`processing.beamform_cuda`, the optional ``gpu-cuda12`` / ``gpu-cuda13`` extras) and
+``"auto"``, which takes the GPU when numba-cuda finds one. Both compute the same sums in
+float32.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-from scipy.signal import resample_poly
+from scipy.signal import firwin
 
 from processing.backends import ComputeBackend, resolve_backend
 from processing.fastmath import cis_turns
@@ -57,13 +58,54 @@ class VolumeGrid:
         return cls(tuple(b[0] for b in bounds), spacing, tuple(shape))
 
 
+def demodulation_taps(decimation: int) -> np.ndarray:
+    """The decimating low-pass filter, float32 [20 decimation + 1]: linear phase, cut off at
+    the decimated Nyquist rate, Kaiser window (beta 5): the design of scipy's
+    ``resample_poly(x, 1, decimation)``, so the result equals it (tested)."""
+    return firwin(20 * decimation + 1, 1.0 / decimation, window=("kaiser", 5.0)).astype(np.float32)
+
+
+def demodulation_mixer(n_samples: int, fs_hz: float, center_frequency_hz: float, t0_s: float) -> np.ndarray:
+    """``2 exp(-j 2 pi f0 t)`` at the block's sample times, complex64 [n_samples]."""
+    t = t0_s + np.arange(n_samples) / fs_hz
+    return (2.0 * np.exp(-2j * np.pi * center_frequency_hz * t)).astype(np.complex64)
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)
+def _demodulate(rf, mixer, taps, decimation, out):
+    """``out[r, k] = sum_j taps[j] b[r, k decimation - half + j]``, ``b = mixer * rf`` (zero
+    beyond the row, as scipy pads): the mixed row through the centred FIR, kept at every
+    ``decimation``-th sample. The taps are symmetric (linear phase), so this correlation is
+    the convolution; each row is mixed once into a zero-padded copy, which leaves the
+    inner loop two multiply-adds on contiguous floats."""
+    rows, n = rf.shape
+    n_taps = taps.size
+    half = (n_taps - 1) // 2
+    for r in nb.prange(rows):
+        b_re = np.zeros(n + n_taps, np.float32)  # b[s] at half + s
+        b_im = np.zeros(n + n_taps, np.float32)
+        for s in range(n):
+            v = np.float32(rf[r, s])
+            b_re[half + s] = v * mixer[s].real
+            b_im[half + s] = v * mixer[s].imag
+        for k in range(out.shape[1]):
+            first = k * decimation  # b[k decimation - half] is at this index
+            acc_re = np.float32(0.0)
+            acc_im = np.float32(0.0)
+            for j in range(n_taps):
+                acc_re += taps[j] * b_re[first + j]
+                acc_im += taps[j] * b_im[first + j]
+            out[r, k] = acc_re + 1j * acc_im
+
+
 def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: float, decimation: int = DEFAULT_DECIMATION, backend: str = "cpu") -> tuple[np.ndarray, float]:
     """Quadrature demodulation and decimation, once per block.
 
     ``iq(t) = LPF{2 rf(t) exp(-j 2 pi f0 t)}`` with the absolute time t (so the phase
-    refers to the transmit's time zero), then decimated by a linear-phase polyphase filter
-    (scipy's resample_poly) that keeps the timing: IQ sample k lies at
-    ``t0_s + k decimation / fs``.
+    refers to the transmit's time zero), then decimated by a linear-phase FIR
+    (:func:`demodulation_taps`, centred, so the timing is kept): IQ sample k lies at
+    ``t0_s + k decimation / fs``. The filter runs only at the kept samples (a polyphase
+    decimator): a tenth of the work of filtering every sample and then decimating.
 
     Parameters
     ----------
@@ -72,19 +114,22 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
     Returns
     -------
     (complex64 [..., ceil(n_samples / decimation)], IQ rate in Hz); with the ``cuda``
-    backend the IQ stays on the device (a CuPy array) for :func:`das_beamform`.
+    backend the IQ stays on the device for :func:`das_beamform` (the same filter there).
     """
+    if decimation < 1:
+        raise ValueError(f"decimation: must be at least 1, got {decimation}")
+    mixer = demodulation_mixer(rf.shape[-1], fs_hz, center_frequency_hz, t0_s)
+    taps = demodulation_taps(decimation) if decimation > 1 else np.ones(1, np.float32)
     if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
-        return beamform_cuda.rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, decimation), fs_hz / decimation
-    n = rf.shape[-1]
-    t = t0_s + np.arange(n) / fs_hz
-    mixer = (2.0 * np.exp(-2j * np.pi * center_frequency_hz * t)).astype(np.complex64)
-    baseband = rf.astype(np.float32) * mixer
-    if decimation > 1:
-        baseband = resample_poly(baseband, 1, decimation, axis=-1)
-    return baseband.astype(np.complex64), fs_hz / decimation
+        return beamform_cuda.rf_to_iq(rf, mixer, taps, decimation), fs_hz / decimation
+    rows = np.ascontiguousarray(rf.reshape(-1, rf.shape[-1]))
+    if rows.dtype not in (np.int16, np.float32):
+        rows = rows.astype(np.float32)
+    out = np.empty((rows.shape[0], -(-rf.shape[-1] // decimation)), np.complex64)
+    _demodulate(rows, mixer, taps, decimation, out)
+    return out.reshape(*rf.shape[:-1], out.shape[1]), fs_hz / decimation
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)

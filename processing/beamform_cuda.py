@@ -6,13 +6,13 @@ output. Each thread keeps its transmit delays and phases in local arrays and wal
 elements, exactly as the CPU kernel does (same taper, obliquity, truncating index and
 normalisation), so the two backends agree to float32 rounding.
 
-The kernel is Python compiled by numba-cuda. With ``NUMBA_ENABLE_CUDASIM=1`` numba runs
-the same source on the CPU instead (one Python thread per GPU thread): that is how the
-default test suite checks it on tiny grids where no GPU is (``emulated()``). On a GPU the
-channel data are demodulated on the device by CuPy (``cupyx``'s ``resample_poly``, scipy's
-filter), and beamformed there without a round trip; emulated, the demodulation runs on
-the host. Imported only when the ``cuda`` backend is used: numba-cuda and CuPy are the
-optional ``gpu-cuda12`` / ``gpu-cuda13`` extras.
+The block is demodulated on the device too (:func:`_demodulate_kernel`, the CPU's filter,
+one thread per IQ sample), so it is uploaded once, as int16, and its IQ never leaves the
+device. The kernels are Python compiled by numba-cuda. With ``NUMBA_ENABLE_CUDASIM=1``
+numba runs the same source on the CPU instead (one Python thread per GPU thread): that is
+how the default test suite checks them on tiny inputs where no GPU is (``emulated()``).
+Imported only when the ``cuda`` backend is used: numba-cuda is the optional
+``gpu-cuda12`` / ``gpu-cuda13`` extra.
 """
 
 from __future__ import annotations
@@ -119,51 +119,61 @@ def device_name() -> str:
     return name.decode() if isinstance(name, bytes) else str(name)
 
 
-def _on_cupy(a) -> bool:
-    return type(a).__module__.split(".")[0] == "cupy"
+@cuda.jit(fastmath=True)
+def _demodulate_kernel(rf, mixer, taps, decimation, out):
+    """:func:`processing.beamform._demodulate` with one thread per output sample ``out[r, k]``
+    (k fastest): the mixing is done on the fly, as each input sample is read by few taps."""
+    rows, n = rf.shape
+    n_out = out.shape[1]
+    t = cuda.grid(1)
+    if t >= rows * n_out:
+        return
+    r = t // n_out
+    k = t - r * n_out
+    half = (taps.shape[0] - 1) // 2
+    first = k * decimation - half
+    acc_re = _F32(0.0)
+    acc_im = _F32(0.0)
+    for j in range(max(0, -first), min(taps.shape[0], n - first)):
+        s = first + j
+        w = taps[j] * _F32(rf[r, s])
+        acc_re += w * mixer[s].real
+        acc_im += w * mixer[s].imag
+    out[r, k] = complex(acc_re, acc_im)
 
 
-def rf_to_iq(rf, fs_hz: float, center_frequency_hz: float, t0_s: float, decimation: int):
-    """:func:`processing.beamform.rf_to_iq` on the device (a CuPy array); emulated, on the
-    host (CuPy is not emulated)."""
-    if emulated():
-        from processing.beamform import rf_to_iq as host_rf_to_iq
+def _on_device(a) -> bool:
+    return hasattr(a, "copy_to_host") or hasattr(a, "__cuda_array_interface__")
 
-        return host_rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, decimation, backend="cpu")[0]
-    import cupy as cp
-    from cupyx.scipy.signal import resample_poly
 
-    rf = cp.asarray(rf)
-    t = t0_s + cp.arange(rf.shape[-1]) / fs_hz
-    mixer = (2.0 * cp.exp(-2j * cp.pi * center_frequency_hz * t)).astype(cp.complex64)
-    baseband = rf.astype(cp.float32) * mixer
-    if decimation > 1:
-        baseband = resample_poly(baseband, 1, decimation, axis=-1)
-    return baseband.astype(cp.complex64)
+def rf_to_iq(rf, mixer: np.ndarray, taps: np.ndarray, decimation: int):
+    """:func:`processing.beamform.rf_to_iq` on the device: the block uploaded once, its IQ
+    complex64 [..., n_iq] left there (a numba device array) for :func:`das`."""
+    rows = np.ascontiguousarray(np.asarray(rf).reshape(-1, rf.shape[-1]))
+    if rows.dtype not in (np.int16, np.float32):
+        rows = rows.astype(np.float32)
+    n_out = -(-rows.shape[1] // decimation)
+    out = cuda.device_array((rows.shape[0], n_out), np.complex64)
+    n = rows.shape[0] * n_out
+    _demodulate_kernel[(n + THREADS - 1) // THREADS, THREADS](cuda.to_device(rows), cuda.to_device(mixer), cuda.to_device(taps), decimation, out)
+    return out.reshape(*rf.shape[:-1], n_out)
 
 
 def _to_kernel(a, dtype):
-    """``a`` where the kernel reads it: on the device (CuPy arrays stay where they are), or,
-    emulated, a host array."""
-    if _on_cupy(a):
-        import cupy as cp
-
-        return cp.ascontiguousarray(a, dtype)
-    a = np.ascontiguousarray(a, dtype)
-    return a if emulated() else cuda.to_device(a)
+    """``a`` on the device (a device array stays where it is)."""
+    return a if _on_device(a) else cuda.to_device(np.ascontiguousarray(a, dtype))
 
 
 def das(iq, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> np.ndarray:
     """The compounded volume complex64 [nx, ny, nz] (host array) from IQ [n_tx, n_el, n_iq]
-    (host, or CuPy on the device)."""
+    (host, or on the device from :func:`rf_to_iq`)."""
     n_tx, n_el, n_iq = iq.shape
     if n_tx > MAX_TX:
         raise ValueError(f"iq: {n_tx} transmits, the cuda backend handles at most {MAX_TX}")
     nx, ny, nz = len(xs), len(ys), len(zs)
     n = nx * ny * nz
-    out = np.empty((nx, ny, nz, 2), np.float32) if emulated() else cuda.device_array((nx, ny, nz, 2), np.float32)
+    out = cuda.device_array((nx, ny, nz, 2), np.float32)
     args = [_to_kernel(iq, np.complex64), *(_to_kernel(a, np.float32) for a in (el_pos, dirs, xs, ys, zs))]
     scalars = [np.float32(s) for s in (t0_s, fs_iq, f0, inv_c, half_aperture_per_z)]
     _das_kernel[(n + THREADS - 1) // THREADS, THREADS](*args, *scalars, out)
-    host = out if emulated() else out.copy_to_host()
-    return np.ascontiguousarray(host.view(np.complex64)[..., 0])
+    return np.ascontiguousarray(out.copy_to_host().view(np.complex64)[..., 0])

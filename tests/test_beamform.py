@@ -10,7 +10,7 @@ from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.backends import cuda_available, cuda_emulated, resolve_backend
-from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
+from processing.beamform import VolumeGrid, beamform_rf, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
@@ -19,7 +19,7 @@ WAVELENGTH = C / F0
 # every backend that can run here: the cuda kernels on a GPU, or emulated by numba's CUDA
 # simulator where none is (tests/conftest.py sets NUMBA_ENABLE_CUDASIM=1 then)
 CUDA_RUNS = cuda_available() or cuda_emulated()
-BACKENDS = ["cpu", pytest.param("cuda", marks=(pytest.mark.gpu, pytest.mark.skipif(not CUDA_RUNS, reason="no CUDA device (numba-cuda, CuPy) and no emulation")))]
+BACKENDS = ["cpu", pytest.param("cuda", marks=(pytest.mark.gpu, pytest.mark.skipif(not CUDA_RUNS, reason="no CUDA device (numba-cuda) and no emulation")))]
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +177,42 @@ def test_backend_selection_names_what_is_wrong():
     assert resolve_backend("cpu") == "cpu"
     assert resolve_backend("auto") == ("cuda" if cuda_available() else "cpu")
     if not (cuda_available() or cuda_emulated()):
-        with pytest.raises(ValueError, match="needs numba-cuda and CuPy"):
+        with pytest.raises(ValueError, match="needs numba-cuda"):
             resolve_backend("cuda")
     if cuda_emulated():
         assert resolve_backend("auto") == "cpu"  # the simulator only when asked for by name
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("n_samples", [768, 101, 7])
+def test_demodulation_equals_scipys_mix_and_resample_poly(backend, n_samples):
+    """An independent computation: 2 exp(-j 2 pi f0 t) times the RF, through scipy's own
+    resample_poly (the filter design the kernels copy), at every length's edge case."""
+    from scipy.signal import resample_poly
+
+    rng = np.random.default_rng(n_samples)
+    rf = rng.integers(-3000, 3000, (2, 3, n_samples)).astype(np.int16)
+    fs, t0 = 15.625e6, 1.3e-5
+    iq, fs_iq = rf_to_iq(rf, fs, F0, t0, decimation=4, backend=backend)
+    iq = iq.copy_to_host() if hasattr(iq, "copy_to_host") else iq
+    t = t0 + np.arange(n_samples) / fs
+    ref = resample_poly(rf * 2.0 * np.exp(-2j * np.pi * F0 * t), 1, 4, axis=-1)
+    assert fs_iq == fs / 4 and iq.shape == ref.shape == (2, 3, -(-n_samples // 4))
+    assert np.max(np.abs(iq - ref)) / np.max(np.abs(ref)) < 1e-5
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not CUDA_RUNS, reason="no CUDA device (numba-cuda) and no emulation")
+def test_a_block_beamformed_on_the_device_equals_the_cpus(paper):
+    """RF in, volume out, the IQ never leaving the device: the same as the CPU's path."""
+    from dataclasses import replace
+
+    seq = replace(paper.sequence, angles_rad=paper.sequence.angles_rad[:2])
+    phys = SessionPhysics(paper.probe, seq, paper.units, SimSettings(scene="points", points_m=((0.001, 0.0, 0.016),), snr_db=40.0), 1, paper.receive.depth_m, paper.receive.half_width_m)
+    sel = np.random.default_rng(5).choice(512, 8, replace=False)
+    rf = np.ascontiguousarray(phys.render_float(0)[:, sel], np.float32)
+    el = paper.probe.element_positions()[sel]
+    grid = VolumeGrid.spanning((0.0008, 0.0012), (-0.0002, 0.0002), (0.0155, 0.0165), (2, 2, 3))
+    args = (rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid)
+    on_device, on_cpu = beamform_rf(*args, backend="cuda"), beamform_rf(*args, backend="cpu")
+    assert np.max(np.abs(on_device - on_cpu)) / np.max(np.abs(on_cpu)) < 1e-4

@@ -1,6 +1,6 @@
 """Beamforming throughput on the fixed workload, against a plain DAS and public peers in the same run.
 
-    python tests/bench/bench_beamform.py [--runs 5] [--backend cpu|cuda] [--no-peers] [--grid NX NY NZ]
+    python tests/bench/bench_beamform.py [--runs 5] [--backend cpu|cuda] [--no-peers] [--grid NX NY NZ] [--elements N]
 
 Workload (issue 4): 512 elements, 9 plane waves, 768 RF samples, grid 48 x 48 x 128
 (x, y in +-7.2 mm, z 10-30 mm), channel data of point targets from the simulator. Reports
@@ -9,8 +9,9 @@ per second, for ours and for the baseline (the textbook loop: per voxel, element
 transmit, the delay, a linear interpolation of the IQ and exp(j 2 pi f0 tau), in
 numba, parallel over voxels), their ratio, and whether both put the targets in the same
 voxel. "ours from RF" adds the demodulation of the block (the processing node's cost).
-``--grid`` changes the voxel counts over the same box (a tiny one for the cuda kernels
-emulated by numba's simulator, ``tests/bench/gpu_check.sh``).
+``--grid`` changes the voxel counts over the same box and ``--elements`` keeps the first N
+elements (tiny ones for the cuda kernels emulated by numba's simulator,
+``tests/bench/gpu_check.sh``).
 
 Peers, each skipped with the reason when its import fails (``pip install -e ".[bench]"``),
 each reported with whether every target it images peaks within one voxel of ours:
@@ -42,13 +43,14 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
+from scipy.signal import resample_poly
 
 from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
 from processing.backends import backend_description, resolve_backend
-from processing.beamform import VolumeGrid, beamform_rf, das_beamform, rf_to_iq
+from processing.beamform import DEFAULT_DECIMATION, VolumeGrid, beamform_rf, das_beamform, demodulation_mixer, rf_to_iq
 
 TARGETS = ((0.0, 0.0, 0.02), (0.003, -0.002, 0.015), (-0.004, 0.003, 0.026))
 PYMUST_TARGET, PYMUST_ROWS = 1, 8  # off axis, so a steering error would move its peak
@@ -80,15 +82,19 @@ def main(argv=None) -> dict:
     p.add_argument("--backend", choices=("cpu", "cuda"), default="cpu", help="ours on the CPU (numba) or the GPU (numba-cuda)")
     p.add_argument("--no-peers", action="store_true", help="ours and the plain DAS only (the GPU check)")
     p.add_argument("--grid", type=int, nargs=3, default=(48, 48, 128), metavar=("NX", "NY", "NZ"), help="voxels over the workload's box (default 48 48 128)")
+    p.add_argument("--elements", type=int, default=512, metavar="N", help="the first N of the array's elements (default all 512)")
     args = p.parse_args(argv)
     cfg = load_config(builtin_config_path("paper"))
     seq = cfg.sequence
     phys = SessionPhysics(cfg.probe, seq, cfg.units, SimSettings(scene="points", points_m=TARGETS, snr_db=60.0), 1, cfg.receive.depth_m, cfg.receive.half_width_m)
-    rf = phys.render_float(0)
-    t = time.perf_counter()
+    rf = np.ascontiguousarray(phys.render_float(0)[:, : args.elements])
     iq, fs_iq = rf_to_iq(rf, seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
-    demod_s = time.perf_counter() - t
-    el, dirs = cfg.probe.element_positions(), seq.directions()
+    # the demodulation against scipy's mix + resample_poly (what it replaced), both on the CPU
+    block = rf.astype(np.int16)
+    demod_s, _ = _median_time(lambda: rf_to_iq(block, seq.fs_hz, seq.center_frequency_hz, seq.t0_s), args.runs)
+    mixer = demodulation_mixer(rf.shape[-1], seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
+    scipy_s, _ = _median_time(lambda: resample_poly(block.astype(np.float32) * mixer, 1, DEFAULT_DECIMATION, axis=-1), min(args.runs, 5))
+    el, dirs = cfg.probe.element_positions()[: args.elements], seq.directions()
     grid = VolumeGrid.spanning((-7.2e-3, 7.2e-3), (-7.2e-3, 7.2e-3), (10e-3, 30e-3), tuple(args.grid))
     xs, ys, zs = grid.axes()
     work = grid.shape[0] * grid.shape[1] * grid.shape[2] * len(el) * len(dirs)
@@ -113,7 +119,7 @@ def main(argv=None) -> dict:
         print(f"{name:16s}: median {med * 1e3:.2f} ms/volume over {runs} ({1 / med:.2f} volumes/s, {work / med / 1e9:.2f} G voxel*element*transmit/s)")
     same = peaks["ours"] == peaks["plain numba DAS"]
     ratio = results["plain numba DAS"] / results["ours"]
-    print(f"IQ demodulation of the block: {demod_s * 1e3:.0f} ms; targets in the same voxels: {same}")
+    print(f"IQ demodulation of the block on the CPU: {demod_s * 1e3:.0f} ms, scipy's mix + resample_poly {scipy_s * 1e3:.0f} ms ({scipy_s / demod_s:.1f}x); targets in the same voxels: {same}")
     print(f"ours_vs_plain_numba: {ratio:.2f}")
     out = {
         "ours_s": results["ours"],

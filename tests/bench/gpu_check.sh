@@ -5,7 +5,7 @@
 #   tests/bench/gpu_check.sh           on a machine with an NVIDIA GPU
 #   EMULATE=1 tests/bench/gpu_check.sh here, with numba's CUDA simulator on tiny grids
 #
-# It needs the image's numba-cuda, CuPy (any CUDA major), numpy, scipy and pytest, and
+# It needs the image's numba-cuda (either CUDA major), numpy, scipy and pytest, and
 # none of zenoh, mcap or pyuff-ustb (the tests and the benchmark here do not import them).
 # The one dependency such an image lacks, isal, travels as a wheel: `make gpu-wheels`
 # puts it in .whl/ (git-ignored; carry it), and this script installs what .whl/ holds
@@ -20,10 +20,10 @@ fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 if [[ "${EMULATE:-0}" == 1 ]]; then
     export NUMBA_ENABLE_CUDASIM=1
-    grid=(2 2 4) runs=1
+    grid=(2 2 3) runs=1 elements=4
 else
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-    grid=(48 48 128) runs=50
+    grid=(48 48 128) runs=50 elements=512
 fi
 "$PYTHON" - <<'EOF'
 import numba, numpy
@@ -33,4 +33,4 @@ print("device:", backends.backend_description(backends.resolve_backend("cuda")))
 EOF
 # --noconftest: the suite's conftest starts zenoh nodes' helpers; these tests need none of it
 timeout 200 "$PYTHON" -m pytest -q --noconftest -p no:cacheprovider -rs tests/test_beamform.py
-timeout 90 "$PYTHON" tests/bench/bench_beamform.py --backend cuda --runs "$runs" --no-peers --grid "${grid[@]}"
+timeout 90 "$PYTHON" tests/bench/bench_beamform.py --backend cuda --runs "$runs" --no-peers --grid "${grid[@]}" --elements "$elements"

@@ -22,8 +22,7 @@ import numpy as np
 
 from acquisition.config import Clutter, MotionCorrection, SessionConfig, processing_box
 from processing import clutter, localization, motion
-from processing.backends import resolve_backend
-from processing.beamform import VolumeGrid, beamform_rf, bmode_db
+from processing.beamform import BlockBeamformer, VolumeGrid, bmode_db
 from processing.transforms import apply_pose, invert_pose
 from recordings import tables
 
@@ -36,11 +35,11 @@ def processing_grid(cfg: SessionConfig) -> VolumeGrid:
     return VolumeGrid.spanning(*bounds, shape)
 
 
-def assemble_block(cfg: SessionConfig, halves: dict[str, np.ndarray]) -> np.ndarray:
+def assemble_block(cfg: SessionConfig, halves: dict[str, np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
     """Both units' blocks (int16 [n_tx, 256, n_samples]) as one [n_tx, 512, n_samples] in
-    the array's element order."""
+    the array's element order (into ``out`` when given: a GPU's pinned staging buffer)."""
     seq = cfg.sequence
-    rf = np.empty((seq.n_tx, len(cfg.probe.elements), seq.n_samples), np.int16)
+    rf = np.empty((seq.n_tx, len(cfg.probe.elements), seq.n_samples), np.int16) if out is None else out
     for u in cfg.units:
         rf[:, cfg.probe.array_indices(u.elements)] = halves[u.name]
     return rf
@@ -74,18 +73,29 @@ class Pipeline:
     def __init__(self, cfg: SessionConfig, backend: str | None = None):
         self.cfg = cfg
         self.grid = processing_grid(cfg)
-        self.backend = resolve_backend(backend or cfg.processing.backend)  # "auto" settled once, a missing GPU said at once
+        seq = cfg.sequence
+        # "auto" settled once, a missing GPU said at once, a GPU's buffers made once
+        self.beamformer = BlockBeamformer(
+            (seq.n_tx, len(cfg.probe.elements), seq.n_samples),
+            seq.fs_hz,
+            seq.t0_s,
+            seq.center_frequency_hz,
+            seq.sound_speed_m_s,
+            cfg.probe.element_positions(),
+            seq.directions(),
+            self.grid,
+            cfg.processing.f_number,
+            backend or cfg.processing.backend,
+        )
+        self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None
         self._ensemble: list[_Member] = []
         self._ffd: motion.FfdResult | None = None
         self._processed = 0
-        seq = cfg.sequence
         self.wavenumber_rad_m = 4.0 * np.pi * seq.center_frequency_hz / seq.sound_speed_m_s  # pulse and echo
 
     def beamform(self, halves: dict[str, np.ndarray]) -> np.ndarray:
-        seq, p = self.cfg.sequence, self.cfg.processing
-        rf = assemble_block(self.cfg, halves)
-        return beamform_rf(rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, self.cfg.probe.element_positions(), seq.directions(), self.grid, p.f_number, self.backend)
+        return self.beamformer(assemble_block(self.cfg, halves, self.beamformer.staging))
 
     def volume(self, index: int, halves: dict[str, np.ndarray]) -> VolumeResult:
         """Beamform one volume and estimate its motion; it joins the current ensemble."""

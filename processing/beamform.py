@@ -200,6 +200,13 @@ def _das(iq_re, iq_im, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_ap
             out_im[ix, iy, iz] = acc_im[iz] * norm
 
 
+def _axes(grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xs, ys, zs = (np.ascontiguousarray(a, np.float64) for a in grid.axes())
+    if zs.min() <= 0:
+        raise ValueError("grid: every voxel must lie below the array (z > 0)")
+    return xs, ys, zs
+
+
 def das_beamform(
     iq: np.ndarray,
     fs_iq_hz: float,
@@ -222,9 +229,7 @@ def das_beamform(
         raise ValueError(f"iq: shape {iq.shape} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
     if f_number <= 0:
         raise ValueError(f"f_number: must be positive, got {f_number}")
-    xs, ys, zs = (np.ascontiguousarray(a, np.float64) for a in grid.axes())
-    if zs.min() <= 0:
-        raise ValueError("grid: every voxel must lie below the array (z > 0)")
+    xs, ys, zs = _axes(grid)
     if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
@@ -251,6 +256,57 @@ def das_beamform(
     return (out_re + 1j * out_im).astype(np.complex64)
 
 
+class BlockBeamformer:
+    """RF blocks [n_tx, n_el, n_samples] of one shape to compounded IQ volumes on one grid,
+    demodulation and delay-and-sum on the same backend. What does not change per block is
+    prepared once; on a GPU that is the device's buffers, constants and stream
+    (:class:`processing.beamform_cuda.DeviceBeamformer`), and the block is uploaded once,
+    its IQ never leaving the device. ``staging`` is where a caller may assemble the next
+    block to save a copy (a pinned host buffer on a GPU; None on the CPU)."""
+
+    def __init__(
+        self,
+        block_shape: tuple[int, int, int],
+        fs_hz: float,
+        t0_s: float,
+        center_frequency_hz: float,
+        sound_speed_m_s: float,
+        element_pos_m: np.ndarray,
+        directions: np.ndarray,
+        grid: VolumeGrid,
+        f_number: float = DEFAULT_F_NUMBER,
+        backend: str = "auto",
+        dtype=np.int16,
+        decimation: int = DEFAULT_DECIMATION,
+    ):
+        if tuple(block_shape[:2]) != (len(directions), len(element_pos_m)):
+            raise ValueError(f"block: shape {tuple(block_shape)} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
+        if f_number <= 0:
+            raise ValueError(f"f_number: must be positive, got {f_number}")
+        self.backend = resolve_backend(backend)
+        self.geometry = (fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, decimation)
+        self.staging = None
+        self._device = None
+        if self.backend == ComputeBackend.CUDA:
+            from processing import beamform_cuda
+
+            xs, ys, zs = _axes(grid)
+            mixer = demodulation_mixer(block_shape[-1], fs_hz, center_frequency_hz, t0_s)
+            taps = demodulation_taps(decimation) if decimation > 1 else np.ones(1, np.float32)
+            self._device = beamform_cuda.DeviceBeamformer(
+                tuple(block_shape), dtype, mixer, taps, decimation, element_pos_m, directions, xs, ys, zs, t0_s, fs_hz / decimation, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number)
+            )
+            self.staging = self._device.staging
+
+    def __call__(self, rf: np.ndarray) -> np.ndarray:
+        """The compounded IQ volume complex64 [nx, ny, nz] (a host array) of one block."""
+        if self._device is not None:
+            return self._device(rf)
+        fs_hz, t0_s, f0, c, el, dirs, grid, f_number, decimation = self.geometry
+        iq, fs_iq = rf_to_iq(rf, fs_hz, f0, t0_s, decimation, backend=self.backend)
+        return das_beamform(iq, fs_iq, t0_s, f0, c, el, dirs, grid, f_number, self.backend)
+
+
 def beamform_rf(
     rf: np.ndarray,
     fs_hz: float,
@@ -263,11 +319,10 @@ def beamform_rf(
     f_number: float = DEFAULT_F_NUMBER,
     backend: str = "auto",
 ) -> np.ndarray:
-    """One block's RF [n_tx, n_el, n_samples] to its compounded IQ volume, demodulation and
-    delay-and-sum on the same backend (on a GPU the IQ never leaves the device)."""
-    backend = resolve_backend(backend)
-    iq, fs_iq = rf_to_iq(rf, fs_hz, center_frequency_hz, t0_s, backend=backend)
-    return das_beamform(iq, fs_iq, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend)
+    """One block's RF [n_tx, n_el, n_samples] to its compounded IQ volume (a
+    :class:`BlockBeamformer` for one block; a session's blocks should share one)."""
+    dtype = rf.dtype if rf.dtype in (np.int16, np.float32) else np.float32
+    return BlockBeamformer(rf.shape, fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend, dtype)(rf)
 
 
 def bmode_db(volume_iq: np.ndarray) -> np.ndarray:

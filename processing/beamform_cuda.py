@@ -146,34 +146,80 @@ def _on_device(a) -> bool:
     return hasattr(a, "copy_to_host") or hasattr(a, "__cuda_array_interface__")
 
 
-def rf_to_iq(rf, mixer: np.ndarray, taps: np.ndarray, decimation: int):
-    """:func:`processing.beamform.rf_to_iq` on the device: the block uploaded once, its IQ
-    complex64 [..., n_iq] left there (a numba device array) for :func:`das`."""
-    rows = np.ascontiguousarray(np.asarray(rf).reshape(-1, rf.shape[-1]))
-    if rows.dtype not in (np.int16, np.float32):
-        rows = rows.astype(np.float32)
-    n_out = -(-rows.shape[1] // decimation)
-    out = cuda.device_array((rows.shape[0], n_out), np.complex64)
-    n = rows.shape[0] * n_out
-    _demodulate_kernel[(n + THREADS - 1) // THREADS, THREADS](cuda.to_device(rows), cuda.to_device(mixer), cuda.to_device(taps), decimation, out)
-    return out.reshape(*rf.shape[:-1], n_out)
-
-
 def _to_kernel(a, dtype):
     """``a`` on the device (a device array stays where it is)."""
     return a if _on_device(a) else cuda.to_device(np.ascontiguousarray(a, dtype))
 
 
+def _blocks(n: int) -> int:
+    return (n + THREADS - 1) // THREADS
+
+
+def _rows(rf) -> np.ndarray:
+    rows = np.ascontiguousarray(np.asarray(rf).reshape(-1, rf.shape[-1]))
+    return rows if rows.dtype in (np.int16, np.float32) else rows.astype(np.float32)
+
+
+def rf_to_iq(rf, mixer: np.ndarray, taps: np.ndarray, decimation: int):
+    """:func:`processing.beamform.rf_to_iq` on the device: the block uploaded once, its IQ
+    complex64 [..., n_iq] left there (a numba device array) for :func:`das`."""
+    rows = _rows(rf)
+    out = cuda.device_array((rows.shape[0], -(-rows.shape[1] // decimation)), np.complex64)
+    _demodulate_kernel[_blocks(out.size), THREADS](cuda.to_device(rows), cuda.to_device(mixer), cuda.to_device(taps), decimation, out)
+    return out.reshape(*rf.shape[:-1], out.shape[1])
+
+
+def _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> list:
+    return [np.float32(v) for v in (t0_s, fs_iq, f0, inv_c, half_aperture_per_z)]
+
+
 def das(iq, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> np.ndarray:
     """The compounded volume complex64 [nx, ny, nz] (host array) from IQ [n_tx, n_el, n_iq]
     (host, or on the device from :func:`rf_to_iq`)."""
-    n_tx, n_el, n_iq = iq.shape
-    if n_tx > MAX_TX:
-        raise ValueError(f"iq: {n_tx} transmits, the cuda backend handles at most {MAX_TX}")
-    nx, ny, nz = len(xs), len(ys), len(zs)
-    n = nx * ny * nz
-    out = cuda.device_array((nx, ny, nz, 2), np.float32)
+    if iq.shape[0] > MAX_TX:
+        raise ValueError(f"iq: {iq.shape[0]} transmits, the cuda backend handles at most {MAX_TX}")
+    out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
     args = [_to_kernel(iq, np.complex64), *(_to_kernel(a, np.float32) for a in (el_pos, dirs, xs, ys, zs))]
-    scalars = [np.float32(s) for s in (t0_s, fs_iq, f0, inv_c, half_aperture_per_z)]
-    _das_kernel[(n + THREADS - 1) // THREADS, THREADS](*args, *scalars, out)
+    _das_kernel[_blocks(out.size // 2), THREADS](*args, *_scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z), out)
     return np.ascontiguousarray(out.copy_to_host().view(np.complex64)[..., 0])
+
+
+class DeviceBeamformer:
+    """Blocks of one shape to volumes on one grid, with what does not change per block set
+    up once: the geometry, the filter and the mixer on the device, the block's, the IQ's and
+    the volume's device buffers, a page-locked (pinned) host buffer for the block in and
+    one for the volume out (copies from and to pinned memory run at the bus's full rate and
+    asynchronously), and one stream on which each block's upload, the two kernels and the
+    download are queued, so the host waits once per block.
+
+    ``staging`` is the pinned block buffer: a caller that assembles its block into it
+    saves one host copy. Not thread-safe (one block at a time, as the processing node's
+    worker calls it)."""
+
+    def __init__(self, block_shape: tuple[int, int, int], dtype, mixer, taps, decimation: int, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z):
+        n_tx, n_el, n_samples = block_shape
+        if n_tx > MAX_TX:
+            raise ValueError(f"block: {n_tx} transmits, the cuda backend handles at most {MAX_TX}")
+        self.decimation = decimation
+        self.stream = cuda.stream()
+        self.staging = cuda.pinned_array(block_shape, dtype)
+        self._block = cuda.device_array((n_tx * n_el, n_samples), dtype)
+        self._iq = cuda.device_array((n_tx * n_el, -(-n_samples // decimation)), np.complex64)
+        self._out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
+        self._host_out = cuda.pinned_array(self._out.shape, np.float32)
+        self._mixer, self._taps = cuda.to_device(mixer), cuda.to_device(taps)
+        self._geometry = [cuda.to_device(np.ascontiguousarray(a, np.float32)) for a in (el_pos, dirs, xs, ys, zs)]
+        self._scalars = _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z)
+
+    def __call__(self, rf) -> np.ndarray:
+        """The compounded volume complex64 [nx, ny, nz] of one block [n_tx, n_el, n]."""
+        if rf is not self.staging:
+            self.staging[...] = rf
+        s = self.stream
+        self._block.copy_to_device(self.staging.reshape(self._block.shape), stream=s)
+        _demodulate_kernel[_blocks(self._iq.size), THREADS, s](self._block, self._mixer, self._taps, self.decimation, self._iq)
+        iq = self._iq.reshape(self.staging.shape[0], self.staging.shape[1], self._iq.shape[1])
+        _das_kernel[_blocks(self._out.size // 2), THREADS, s](iq, *self._geometry, *self._scalars, self._out)
+        self._out.copy_to_host(self._host_out, stream=s)
+        s.synchronize()
+        return self._host_out.view(np.complex64)[..., 0].copy()

@@ -10,7 +10,7 @@ from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.backends import cuda_available, cuda_emulated, resolve_backend
-from processing.beamform import VolumeGrid, beamform_rf, das_beamform, rf_to_iq
+from processing.beamform import BlockBeamformer, VolumeGrid, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
@@ -203,16 +203,26 @@ def test_demodulation_equals_scipys_mix_and_resample_poly(backend, n_samples):
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not CUDA_RUNS, reason="no CUDA device (numba-cuda) and no emulation")
-def test_a_block_beamformed_on_the_device_equals_the_cpus(paper):
-    """RF in, volume out, the IQ never leaving the device: the same as the CPU's path."""
+def test_blocks_beamformed_on_the_device_equal_the_cpus(paper):
+    """RF in, volume out, the IQ never leaving the device, two blocks through one set of
+    device buffers (the second assembled in the pinned staging buffer): as on the CPU."""
     from dataclasses import replace
 
     seq = replace(paper.sequence, angles_rad=paper.sequence.angles_rad[:2])
     phys = SessionPhysics(paper.probe, seq, paper.units, SimSettings(scene="points", points_m=((0.001, 0.0, 0.016),), snr_db=40.0), 1, paper.receive.depth_m, paper.receive.half_width_m)
     sel = np.random.default_rng(5).choice(512, 8, replace=False)
-    rf = np.ascontiguousarray(phys.render_float(0)[:, sel], np.float32)
+    rf = phys.render_float(0)[:, sel, :320]  # the echo at 16 mm lies near sample 220: a shorter block emulates faster
+    first = np.round(rf / np.abs(rf).max() * 3000).astype(np.int16)
+    second = np.roll(first, 7, axis=-1)  # another block: each echo 7 samples later
     el = paper.probe.element_positions()[sel]
     grid = VolumeGrid.spanning((0.0008, 0.0012), (-0.0002, 0.0002), (0.0155, 0.0165), (2, 2, 3))
-    args = (rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid)
-    on_device, on_cpu = beamform_rf(*args, backend="cuda"), beamform_rf(*args, backend="cpu")
-    assert np.max(np.abs(on_device - on_cpu)) / np.max(np.abs(on_cpu)) < 1e-4
+    args = (first.shape, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid)
+    device, cpu = BlockBeamformer(*args, backend="cuda"), BlockBeamformer(*args, backend="cpu")
+    assert device.staging is not None and cpu.staging is None
+    on_device = [device(first)]
+    device.staging[...] = second
+    on_device.append(device(device.staging))
+    for got, block in zip(on_device, (first, second), strict=True):
+        want = cpu(block)
+        assert np.max(np.abs(got - want)) / np.max(np.abs(want)) < 1e-4
+    assert np.max(np.abs(on_device[1] - on_device[0])) > 0.1 * np.max(np.abs(on_device[0]))  # not the first block's volume again

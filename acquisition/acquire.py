@@ -32,7 +32,7 @@ from typing import TypeVar
 
 import zenoh
 
-from acquisition.config import SessionConfig, expected_recording_bytes
+from acquisition.config import SessionConfig, compute_backend, expected_recording_bytes
 from acquisition.errors import Interrupted, RunFailure, UsageError
 from acquisition.messages import new_run_id
 from acquisition.network import open_session, reachable
@@ -154,6 +154,8 @@ def run_acquire(
     if volumes > cfg.volumes:
         raise UsageError(f"--volumes {volumes}: the session {config_path} has only {cfg.volumes}")
     check_fits(out, expected_recording_bytes(cfg, volumes))  # refused before minutes of rendering, not when the disk fills
+    if cfg.processing.enabled:
+        compute_backend(cfg)  # a "cuda" session on a host without a GPU: refused now, not by the processing node later
     out.parent.mkdir(parents=True, exist_ok=True)
     if any(u.simulated for u in cfg.units):
         from acquisition.simulation import render

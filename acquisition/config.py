@@ -38,7 +38,7 @@ from drivers.unit.settings import (
     setting,
 )
 from processing import acoustics, probe
-from processing.backends import ComputeBackend
+from processing.backends import ComputeBackend, resolve_backend
 
 UNIT_NAMES = ("A", "B")
 N_ELEMENTS = 512
@@ -724,6 +724,17 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
         acquisition_mode(cfg)
     except ValueError as exc:
         fail("link.mode", str(exc))
+
+
+def compute_backend(cfg: SessionConfig, backend: str | None = None) -> str:
+    """``"cpu"`` or ``"cuda"``: where this session's volumes are beamformed on this host
+    (``backend``, or ``processing.backend``, with "auto" settled). Not part of
+    :func:`validate`: a config stays valid on hosts without its GPU (a recording made on
+    one is read anywhere); running it there is a :class:`ConfigError` naming the key."""
+    try:
+        return resolve_backend(backend or cfg.processing.backend)
+    except ValueError as exc:
+        raise ConfigError("processing.backend", str(exc).removeprefix("backend: ") + '; use backend = "auto" or "cpu" on this host', f"session {cfg.name!r}") from None
 
 
 def acquisition_mode(cfg: SessionConfig) -> str:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquisition.config import Clutter, MotionCorrection, SessionConfig, processing_box
+from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute_backend, processing_box
 from processing import clutter, localization, motion
 from processing.beamform import BlockBeamformer, VolumeGrid, bmode_db
 from processing.transforms import apply_pose, invert_pose
@@ -85,7 +85,7 @@ class Pipeline:
             seq.directions(),
             self.grid,
             cfg.processing.f_number,
-            backend or cfg.processing.backend,
+            compute_backend(cfg, backend),
         )
         self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None

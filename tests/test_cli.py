@@ -4,6 +4,7 @@ configs by name, ``--debug`` on either side of the verb, exit codes."""
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from importlib.metadata import version
@@ -13,6 +14,7 @@ import pytest
 
 from acquisition import cli
 from acquisition.config import builtin_config_path, builtin_configs
+from processing.backends import cuda_available
 
 
 def test_version_is_the_installed_packages(capsys):
@@ -77,3 +79,16 @@ def test_a_reader_that_leaves_early_ends_the_verb_quietly_with_141():
     p.stdout.close()  # as `| head` does once it has its lines
     _, err = p.communicate(timeout=60)
     assert p.returncode == 141 and err == b""
+
+
+@pytest.mark.skipif(cuda_available(), reason="this host has a GPU: the session would run")
+def test_a_cuda_session_on_a_host_without_a_gpu_is_refused_at_once(tmp_path):
+    """Before any rendering, exit 2, naming the key and what to set (numba's simulator off:
+    it would stand in for the GPU)."""
+    cfg = tmp_path / "cuda.toml"
+    cfg.write_text(builtin_config_path("quick").read_text().replace("[processing]", '[processing]\nbackend = "cuda"'))
+    env = {**os.environ, "NUMBA_ENABLE_CUDASIM": "0", "ULAOP_CACHE": str(tmp_path / "cache")}
+    p = subprocess.run([sys.executable, "-m", "acquisition.cli", "acquire", str(cfg), "--out", str(tmp_path / "s.mcap")], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith("error: session ") and "processing.backend: 'cuda' needs numba-cuda" in p.stderr and 'use backend = "auto" or "cpu"' in p.stderr
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "s.mcap").exists()

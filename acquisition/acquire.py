@@ -58,9 +58,9 @@ FAILED_FINISH_S = 5.0  # after a failure, what a node still finishing gets befor
 GONE_SETTLE_S = 0.5  # well inside the 2 s in which a lost unit must be reported
 RECORDER_STALE_END_S = 30.0  # a recorder silent this long ends the session
 RECORDER_QUIET_S = 3.0  # at the end, a recorder taking nothing new this long is done
-PEER_WAIT_S = 0.5  # for a first link to another peer, before asking who is alive
+PEER_WAIT_S = 0.5  # for a first link to another peer, before asking who is alive (loopback hub)
 PEER_SETTLE_S = 0.5  # then for gossip to link the peers it knows
-PEER_WAIT_MAX_S = 5.0
+PEER_WAIT_MAX_S = 5.0  # ... and with --connect peers given, which must answer: a loaded host links slowly
 LIVE_QUERY_S = 1.0
 OPTIONAL_NODES = ("processing", "view")  # their loss is reported, the session goes on
 FINAL_STATES = ("stopped", "interrupted", "failed", "fault")  # a node's state in its last status
@@ -167,7 +167,7 @@ def run_acquire(
     watch = SessionWatch(run)
     listen, connect = cfg.network.endpoints(listen, connect)
     with open_session(listen, connect, cfg.network) as z:
-        live = _live_nodes(z, cfg.name)
+        live = _live_nodes(z, cfg.name, expect_peer=bool(connect))
         if live:
             raise UsageError(f"session {cfg.name!r} is running already on this network (nodes alive: {', '.join(live)}); stop it, or give this session another [session] name")
         node = Node(z, cfg.name, "acquire", run, AcquireCounters())
@@ -225,14 +225,19 @@ def run_acquire(
     return 0
 
 
-def _live_nodes(z: zenoh.Session, session: str) -> list[str]:
+def _live_nodes(z: zenoh.Session, session: str, expect_peer: bool) -> list[str]:
     """The nodes of ``session`` alive on the network this session has joined.
 
     Peers do not route for each other: a token is seen from the peer that holds it. So,
     once a first peer is linked, wait for zenoh's gossip to link the others it knows
-    (until their number holds still for PEER_SETTLE_S)."""
+    (until their number holds still for PEER_SETTLE_S); a peer linked whose tokens have not
+    reached this session yet is asked again, up to PEER_WAIT_MAX_S. The first link is waited for
+    PEER_WAIT_S on the loopback hub (which this process may be, alone), and up to
+    PEER_WAIT_MAX_S when ``expect_peer`` (endpoints to connect to were given: a peer
+    there that links late must not let a second session of the same name start)."""
     t0 = time.monotonic()
-    while not list(z.info.peers_zid()) and time.monotonic() - t0 < PEER_WAIT_S:
+    first_wait = PEER_WAIT_MAX_S if expect_peer else PEER_WAIT_S
+    while not list(z.info.peers_zid()) and time.monotonic() - t0 < first_wait:
         time.sleep(0.02)
     count, since = len(list(z.info.peers_zid())), time.monotonic()
     while count and time.monotonic() - since < PEER_SETTLE_S and time.monotonic() - t0 < PEER_WAIT_MAX_S:
@@ -245,6 +250,9 @@ def _live_nodes(z: zenoh.Session, session: str) -> list[str]:
         return {name for name, _ in live_nodes(z, session, LIVE_QUERY_S)}
 
     names = alive()
+    while not names and count and time.monotonic() - t0 < PEER_WAIT_MAX_S:  # linked, but their tokens' declarations may still be on the way
+        time.sleep(0.1)
+        names = alive()
     while names and time.monotonic() - t0 < PEER_WAIT_MAX_S:  # more peers may still be linking
         time.sleep(PEER_SETTLE_S)
         more = alive() | names

@@ -348,8 +348,9 @@ def _set_up_logging(level: str) -> None:
 
 
 def _diagnostic_flags(args: argparse.Namespace) -> list[str]:
-    """The flags that acquire hands on to the nodes it starts."""
-    return (["--debug"] if args.debug else []) + ["--log-level", args.log_level]
+    """The flags that acquire hands on to the nodes it starts (none by default: the nodes'
+    command lines stay what an operator would type)."""
+    return (["--debug"] if args.debug else []) + (["--log-level", args.log_level] if args.log_level != "warning" else [])
 
 
 CONFIG_HELP = "a session config (TOML file), or the name of a shipped one (ulaop configs lists them)"

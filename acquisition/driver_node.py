@@ -191,7 +191,8 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             node.counters.bytes += block.data.nbytes
         status = driver.status()
         node.counters.backlog = status.backlog
-        node.counters.link.update(driver.link_counters)
+        for kind, n in driver.link_counters.items():
+            node.counters.link[kind] = n  # the link's totals, assigned (Counter.update would add them up again)
         elapsed = max(time.monotonic() - t_start, 1e-9)
         node.rates = {"volumes_per_s": blocks / elapsed, "bytes_per_s": node.counters.bytes / elapsed}
         node.publish_status()

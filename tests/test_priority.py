@@ -38,7 +38,13 @@ def compute():
 base = nice_of(threading.get_native_id())
 t = threading.Thread(target=compute)
 t.start(); t.join()
-others = sorted(nice_of(int(tid)) for tid in os.listdir("/proc/self/task") if int(tid) != threading.get_native_id())
+def nice_if_alive(tid):
+    try:
+        return nice_of(tid)
+    except FileNotFoundError:  # a thread that ended after the listing (the joined compute thread)
+        return None
+
+others = sorted(n for tid in os.listdir("/proc/self/task") if int(tid) != threading.get_native_id() and (n := nice_if_alive(int(tid))) is not None)
 print("main", nice_of(threading.get_native_id()), "base", base, "step", COMPUTE_THREAD_NICE, "threads", nb.get_num_threads())
 print("others", *others)
 """

@@ -100,6 +100,7 @@ class Node:
         self.seq = Sequencer()
         self.counters = counters if counters is not None else Counters()  # its kind's (acquisition.status)
         self.rates: dict[str, float] = {}
+        self.info: dict[str, str] = {}  # what the node states about itself in each status (e.g. its compute backend)
         self.state = "starting"
         self.failed = threading.Event()
         self.failure: NodeFailed | None = None
@@ -224,6 +225,8 @@ class Node:
         self.flush_reports()
         key = topics.status(self.session_name, self.name)
         h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": self.counters.wire(), "rates": dict(self.rates)}
+        if self.info:
+            h["info"] = dict(self.info)
         self.put(key, frame.encode(h))
         log.debug("%s: status %s, counters %s", self.name, self.state, h["counters"])
 

@@ -121,7 +121,8 @@ class ProcessingNode:
         self._subs = [z.declare_subscriber(k, self._on_rf) for k in sorted(rf_keys)]
         # a status sent before the recorder's subscription reaches us would show as a loss
         self.node.wait_for_recorder(recorder_wait_s)
-        self.node.event("info", "compute_backend", f"beamforming on {backend_description(self.pipeline.backend)}")
+        self.node.info["backend"] = backend_description(self.pipeline.backend)
+        self.node.event("info", "compute_backend", f"beamforming on {self.node.info['backend']}")
         self.node.state = "running"
         self.node.publish_status(force=True)
         self._worker = self.node.thread(self._work, "processing")

@@ -64,6 +64,8 @@ def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env,
     monkeypatch.setenv("ULAOP_CACHE", env["ULAOP_CACHE"])  # the same cache the drivers used
     rendered = render(cfg)
     frames = frames_by_topic(out)
+    backend = frame.decode(frames[topics.status(session, "processing")][-1]).header["info"]["backend"]
+    assert backend == backend_description(resolve_backend("auto"))  # and in its status, for a watcher
     for u in "AB":
         for k, data in enumerate(frames[topics.rf(session, u)]):
             f = frame.decode(data)

@@ -8,7 +8,8 @@ the median of ``--runs`` runs after a warm-up: volumes/s and voxel x element x t
 per second, for ours and for the baseline (the textbook loop: per voxel, element and
 transmit, the delay, a linear interpolation of the IQ and exp(j 2 pi f0 tau), in
 numba, parallel over voxels), their ratio, and whether both put the targets in the same
-voxel. "ours from RF" adds the demodulation of the block (the processing node's cost).
+voxel. "ours from RF" adds the demodulation of an int16 block, through one
+``BlockBeamformer`` as the processing node does (the processing node's cost).
 ``--grid`` changes the voxel counts over the same box and ``--elements`` keeps the first N
 elements (tiny ones for the cuda kernels emulated by numba's simulator,
 ``tests/bench/gpu_check.sh``).
@@ -50,7 +51,7 @@ from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
 from processing.backends import backend_description, resolve_backend
-from processing.beamform import DEFAULT_DECIMATION, VolumeGrid, beamform_rf, das_beamform, demodulation_mixer, rf_to_iq
+from processing.beamform import DEFAULT_DECIMATION, BlockBeamformer, VolumeGrid, das_beamform, demodulation_mixer, rf_to_iq
 
 TARGETS = ((0.0, 0.0, 0.02), (0.003, -0.002, 0.015), (-0.004, 0.003, 0.026))
 PYMUST_TARGET, PYMUST_ROWS = 1, 8  # off axis, so a steering error would move its peak
@@ -90,7 +91,7 @@ def main(argv=None) -> dict:
     rf = np.ascontiguousarray(phys.render_float(0)[:, : args.elements])
     iq, fs_iq = rf_to_iq(rf, seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
     # the demodulation against scipy's mix + resample_poly (what it replaced), both on the CPU
-    block = rf.astype(np.int16)
+    block = np.round(rf / np.abs(rf).max() * 8000).astype(np.int16)  # as a unit sends it (the render is in arbitrary units)
     demod_s, _ = _median_time(lambda: rf_to_iq(block, seq.fs_hz, seq.center_frequency_hz, seq.t0_s), args.runs)
     mixer = demodulation_mixer(rf.shape[-1], seq.fs_hz, seq.center_frequency_hz, seq.t0_s)
     scipy_s, _ = _median_time(lambda: resample_poly(block.astype(np.float32) * mixer, 1, DEFAULT_DECIMATION, axis=-1), min(args.runs, 5))
@@ -102,8 +103,12 @@ def main(argv=None) -> dict:
     def ours():
         return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, dirs, grid, backend=args.backend)
 
-    def ours_from_rf():  # demodulation included: what the processing node pays per volume
-        return beamform_rf(rf, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, dirs, grid, backend=args.backend)
+    # demodulation included, through one BlockBeamformer (on a GPU its device buffers and
+    # pinned staging made once): what the processing node pays per volume
+    per_block = BlockBeamformer(block.shape, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, dirs, grid, backend=args.backend)
+
+    def ours_from_rf():
+        return per_block(block)
 
     def baseline():
         out = np.empty(grid.shape, np.complex128)

@@ -155,13 +155,13 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
     plt.close(fig)
 
     rows: dict[str, dict[str, float]] = {}
-    tables = {}
+    per_vessel = {}
     if rec.truth and rec.loc:
         for vid, name in (*VESSEL_NAMES.items(), (None, "all bubbles")):
-            tables[name] = error_table(rec, gate, vid)
-            rows[name] = tables[name].row()
+            per_vessel[name] = error_table(rec, gate, vid)
+            rows[name] = per_vessel[name].row()
         fig, ax = plt.subplots(figsize=(6, 4))
-        named = [(n, t.errors_m * 1e6) for n, t in tables.items() if t.errors_m.size]
+        named = [(n, t.errors_m * 1e6) for n, t in per_vessel.items() if t.errors_m.size]
         ax.boxplot([e for _, e in named], tick_labels=[n for n, _ in named], showfliers=True)
         ax.set(ylabel="localization error [um]", title=f"paired within lambda/2 = {gate * 1e6:.0f} um")
         fig.tight_layout()

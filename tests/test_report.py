@@ -35,3 +35,33 @@ def test_error_table_counts_recall_precision_and_errors_per_vessel():
     assert row["mean_um"] == pytest.approx(5.0, abs=0.01) and row["paired"] == 1
     everything = error_table(rec, GATE, vessel=None)
     assert everything.n_true == 3 and everything.recall == pytest.approx(1 / 3)
+
+
+def test_the_report_of_a_recording_with_localizations_has_its_table_and_figures(tmp_path):
+    """``write_report`` end to end on a hand-made processed recording: a bubble of the S
+    vessel localized 5 um off in each of two volumes, one false localization."""
+    from acquisition.config import builtin_config_path, load_config
+    from acquisition.report import write_report
+    from recordings import frame, topics
+    from recordings.mcap_io import FrameWriter
+
+    cfg = load_config(builtin_config_path("quick"))
+    s = cfg.name
+    path = tmp_path / "processed.mcap"
+    with FrameWriter(path) as w:
+        w.set_session(cfg.to_json())
+
+        def put(v, kind, key, payload=None, **h):
+            data = frame.encode({"kind": kind, "session": s, "seq": v, "stamp_ns": 1000 + v, **h}, payload)
+            w.write_frame(key, data, 1000 + v, 1000 + v)
+
+        for v in range(2):
+            put(v, "volume", topics.volume(s, "bmode"), np.zeros((2, 2, 2), np.float32), volume=v, mode="bmode", origin_m=[0.0, 0.0, 0.01], spacing_m=[1e-4] * 3, n_tx=1)
+            put(v, "truth", topics.truth(s), np.array([[0.0, 0.0, 0.013, 1, 2]], np.float32), volume=v, matrix=np.eye(4).tolist())
+            put(v, "loc", topics.loc(s), np.array([[0, 0, 0, 5e-6, 0, 0.013, 1.0], [0, 0, 0, 3e-3, 0, 0.013, 1.0]], np.float32), volume=v)
+    rows = write_report(path, tmp_path / "report")
+    assert rows["S vessel"]["paired"] == 2 and rows["S vessel"]["mean_um"] == pytest.approx(5.0, abs=0.01)
+    assert rows["all bubbles"]["precision"] == pytest.approx(0.5)
+    assert "| S vessel |" in (tmp_path / "report" / "index.md").read_text()
+    for png in ("sr_mips.png", "motion.png", "errors.png"):
+        assert (tmp_path / "report" / png).stat().st_size > 1000

@@ -61,7 +61,10 @@ class VolumeGrid:
 def demodulation_taps(decimation: int) -> np.ndarray:
     """The decimating low-pass filter, float32 [20 decimation + 1]: linear phase, cut off at
     the decimated Nyquist rate, Kaiser window (beta 5): the design of scipy's
-    ``resample_poly(x, 1, decimation)``, so the result equals it (tested)."""
+    ``resample_poly(x, 1, decimation)``, so the result equals it (tested). Decimation 1:
+    the identity, [1]."""
+    if decimation == 1:
+        return np.ones(1, np.float32)
     return firwin(20 * decimation + 1, 1.0 / decimation, window=("kaiser", 5.0)).astype(np.float32)
 
 
@@ -119,7 +122,7 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
     if decimation < 1:
         raise ValueError(f"decimation: must be at least 1, got {decimation}")
     mixer = demodulation_mixer(rf.shape[-1], fs_hz, center_frequency_hz, t0_s)
-    taps = demodulation_taps(decimation) if decimation > 1 else np.ones(1, np.float32)
+    taps = demodulation_taps(decimation)
     if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
@@ -292,7 +295,7 @@ class BlockBeamformer:
 
             xs, ys, zs = _axes(grid)
             mixer = demodulation_mixer(block_shape[-1], fs_hz, center_frequency_hz, t0_s)
-            taps = demodulation_taps(decimation) if decimation > 1 else np.ones(1, np.float32)
+            taps = demodulation_taps(decimation)
             self._device = beamform_cuda.DeviceBeamformer(
                 tuple(block_shape), dtype, mixer, taps, decimation, element_pos_m, directions, xs, ys, zs, t0_s, fs_hz / decimation, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number)
             )

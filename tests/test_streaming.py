@@ -46,8 +46,9 @@ def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env,
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr
     # the nodes' diagnostics, handed on by acquire to every node it starts
-    for node, line in (("recorder", "recording session"), ("driver-A", "volume 0 published"), ("driver-B", "volume 0 published"), ("processing", "volume 0 processed")):
-        assert any(f"[{node}]" in s and line in s for s in stderr.splitlines()), (node, line)
+    # (the processing node may skip the first volumes while it waits for the recorder: any will do)
+    for node, line in (("recorder", r"recording session"), ("driver-A", r"volume 0 published"), ("driver-B", r"volume 0 published"), ("processing", r"volume \d+ processed")):
+        assert any(f"[{node}]" in s and re.search(line, s) for s in stderr.splitlines()), (node, line)
     assert "started recorder (pid" in stderr
     assert f"processing: info: compute_backend: beamforming on {backend_description(resolve_backend('auto'))}" in stderr  # "auto" settled, and said
     cfg = load_config(config)
@@ -64,8 +65,10 @@ def test_acquire_records_every_block_of_both_units_byte_identical(tmp_path, env,
     monkeypatch.setenv("ULAOP_CACHE", env["ULAOP_CACHE"])  # the same cache the drivers used
     rendered = render(cfg)
     frames = frames_by_topic(out)
-    backend = frame.decode(frames[topics.status(session, "processing")][-1]).header["info"]["backend"]
-    assert backend == backend_description(resolve_backend("auto"))  # and in its status, for a watcher
+    last = frame.decode(frames[topics.status(session, "processing")][-1]).header
+    assert last["info"]["backend"] == backend_description(resolve_backend("auto"))  # and in its status, for a watcher
+    done = ProcessingCounters.parse(last["counters"])
+    assert done.assembled == cfg.volumes and done.processed >= 1 and done.processed + done.skipped == cfg.volumes
     for u in "AB":
         for k, data in enumerate(frames[topics.rf(session, u)]):
             f = frame.decode(data)

@@ -29,6 +29,7 @@ from acquisition.config import (
     builtin_configs,
     derived_figures,
     expected_recording_bytes,
+    load_calibration,
     load_config,
     load_network,
     resolve_config,
@@ -235,7 +236,8 @@ def cmd_process(args) -> int:
         out = Path(args.out)
         if out.exists():
             raise UsageError(f"{out}: exists; choose another --out")
-        counts = process_recording(Path(args.from_file), out, args.iq)
+        calibration = load_calibration(args.calibration) if args.calibration else None
+        counts = process_recording(Path(args.from_file), out, args.iq, calibration=calibration)
         problems = ", ".join(f"{k} {v}" for k, v in counts.items() if k not in ("volumes", "localizations"))
         print(f"{out}: {counts['volumes']} volumes processed, {counts['localizations']} localizations from {args.from_file}{'; ' + problems if problems else ''}")
         return 0
@@ -267,6 +269,22 @@ def cmd_process(args) -> int:
         raise node.node.failure
     c = node.counters
     print(f"processing {cfg.name}: {c.processed} of {c.assembled} volumes processed, {c.skipped} skipped, {c.localizations} localizations")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from acquisition.calibrate import calibrate_recording, calibration_toml, phantom_targets
+
+    _readable(args.file)
+    out = Path(args.out)
+    targets = phantom_targets(Path(args.targets)) if args.targets else None
+    fit = calibrate_recording(Path(args.file), targets, args.echo_delay_s)
+    command = (
+        f"ulaop calibrate {Path(args.file).name} --out {out.name}" + (f" --targets {Path(args.targets).name}" if args.targets else "") + f" --echo-delay-s {args.echo_delay_s:g} (ulaop {_version()})"
+    )
+    out.write_text(calibration_toml(fit, command), encoding="utf-8")
+    c = fit.calibration
+    print(f"{out}: onset offset {c.onset_offset_m * 1e6:.1f} um, axial scale {c.axial_scale:.5f}, lateral scale {c.lateral_scale:.5f}, echo delay {c.echo_delay_s * 1e9:.1f} ns ({c.source})")
     return 0
 
 
@@ -435,12 +453,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--from", dest="from_file", metavar="IN.mcap", help="offline: the recording to reprocess")
     s.add_argument("--out", help="offline: the MCAP file of the results (with the raw data)")
     s.add_argument("--iq", action="store_true", help="also publish/write the IQ volumes")
+    s.add_argument("--calibration", metavar="CAL.toml", help="offline: the localizer's calibration (ulaop calibrate), instead of the recorded config's")
     s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
     s.add_argument("--config", help="live: " + CONFIG_HELP)
     _endpoints(s)
     _recorder_wait(s)
     _niceness(s)
     s.set_defaults(run=cmd_process)
+
+    s = verb("calibrate", "the localizer's calibration from a recording of a point phantom")
+    s.add_argument("file", help="a recording of a point phantom (the simulator's points scene, or a lab's)")
+    s.add_argument("--out", required=True, metavar="CAL.toml", help="the calibration file to write")
+    s.add_argument("--targets", metavar="FILE.toml", help="the phantom's points_m = [[x, y, z], ...] in m, probe frame (default: the simulated scene's)")
+    s.add_argument("--echo-delay-s", type=float, default=0.0, help="the contrast agent's echo delay behind a linear scatterer's, measured apart (docs/calibration.md)")
+    s.set_defaults(run=cmd_calibrate)
 
     s = verb("report", "figures and the localization-error table of a processed recording")
     s.add_argument("file", help="a processed recording (acquire's with processing, or process --from's)")

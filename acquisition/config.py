@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import json
 import math
 import re
@@ -39,6 +40,7 @@ from drivers.unit.settings import (
 )
 from processing import acoustics, probe
 from processing.backends import ComputeBackend, resolve_backend
+from processing.calibration import Calibration
 
 UNIT_NAMES = ("A", "B")
 N_ELEMENTS = 512
@@ -69,7 +71,7 @@ class Layout(StrEnum):  # of the sparse array's elements
 
 COMPRESSIONS = tuple(Compression)
 MOTION_MODES = tuple(MotionCorrection)
-TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "network", "recording", "link", "faults")
+TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "calibration", "network", "recording", "link", "faults")
 
 
 class ConfigError(ValueError):
@@ -205,7 +207,6 @@ class ProcessingSettings:
     svd_ensemble: int = setting(64, check=lambda v: 8 <= v <= 1024)  # volumes per clutter-filter block
     svd_cutoff: tuple[int, int] | None = setting(None, read=_svd_cutoff)  # (first kept, first dropped) singular vector; None: automatic
     sr_voxel_m: float = setting(2.0e-5, check=lambda v: 1e-6 <= v <= 1e-3)
-    echo_delay_s: float = setting(0.0, check=lambda v: -1e-6 <= v <= 1e-6)  # the contrast agent's echo onset behind a linear scatterer's (calibration)
 
 
 @dataclass(frozen=True)
@@ -252,6 +253,7 @@ class SessionConfig:
     recording: RecordingSettings
     faults: FaultSettings
     link: LinkSettings = LinkSettings()  # absent from recordings made before the link budget
+    calibration: Calibration = dataclasses.field(default_factory=lambda: shipped_calibration())  # absent from recordings made before it
 
     def unit(self, name: str) -> UnitSettings:
         for u in self.units:
@@ -274,7 +276,7 @@ class SessionConfig:
     def from_dict(cls, data: dict, source: str = "<config frame>") -> SessionConfig:
         """Rebuild from :meth:`to_dict` output (a recording's config), re-validating it."""
         try:
-            cfg = _build(cls, data)
+            cfg = _build(cls, _migrated(data))
             validate(cfg, source)
         except ConfigError:
             raise
@@ -282,6 +284,17 @@ class SessionConfig:
             # a config frame's fields can be any JSON: whatever they break is this error
             raise ConfigError("config", f"not a valid session config ({type(exc).__name__}: {exc})", source) from None
         return cfg
+
+
+def _migrated(data: dict) -> dict:
+    """A config frame of an older version in today's shape: ``processing.echo_delay_s``
+    became a key of the calibration (with the shipped calibration's other values)."""
+    processing = data.get("processing") if isinstance(data, dict) else None
+    if isinstance(processing, dict) and "echo_delay_s" in processing and "calibration" not in data:
+        processing = dict(processing)
+        delay = processing.pop("echo_delay_s")
+        return {**data, "processing": processing, "calibration": {**dataclasses.asdict(shipped_calibration()), "echo_delay_s": delay}}
+    return data
 
 
 def _plain(value):
@@ -347,6 +360,7 @@ _TYPES: dict[tuple[str, str], Any] = {
     ("SessionConfig", "recording"): RecordingSettings,
     ("SessionConfig", "faults"): FaultSettings,
     ("SessionConfig", "link"): LinkSettings,
+    ("SessionConfig", "calibration"): Calibration,
 }
 
 
@@ -414,8 +428,31 @@ def load_config(path: str | Path) -> SessionConfig:
     return parse_config(text, source)
 
 
+SHIPPED_CALIBRATION = "calibration/default.toml"  # under acquisition/configs: made by `ulaop calibrate` (docs/results.md)
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """A calibration file (``ulaop calibrate``'s output): its ``[calibration]`` table."""
+    source = str(path)
+    try:
+        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError("file", f"cannot read ({exc.strerror})", source) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
+    root = _Table(raw, "", source)
+    root.finish(allowed_extra=("calibration",))
+    return _settings(root.table("calibration"), Calibration, defaults={"source": ""})
+
+
+@functools.cache
+def shipped_calibration() -> Calibration:
+    """The calibration a session uses unless its config or ``process --calibration`` gives one."""
+    return load_calibration(resources.files("acquisition.configs").joinpath(SHIPPED_CALIBRATION))
+
+
 def builtin_config_path(name: str) -> Path:
-    """Path of a config shipped with the package (``paper``, ``wire``, ``quick``)."""
+    """Path of a config shipped with the package (``paper``, ``phantom``, ``wire``, ``quick``)."""
     return Path(str(resources.files("acquisition.configs").joinpath(f"{name}.toml")))
 
 
@@ -455,6 +492,7 @@ def parse_config(text: str, source: str = "<config>") -> SessionConfig:
         units=_units(root, probe_settings.elements),
         sim=_settings(root.table("sim"), SimSettings),
         processing=_settings(root.table("processing"), ProcessingSettings),
+        calibration=_settings(root.table("calibration"), Calibration, defaults=dataclasses.asdict(shipped_calibration())),
         network=_network(root.table("network")),
         recording=_settings(root.table("recording"), RecordingSettings),
         faults=_settings(root.table("faults"), FaultSettings),

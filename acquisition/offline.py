@@ -11,6 +11,7 @@ node, without skipping. The ``/viz`` topics are derived anew, as the recorder do
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from acquisition.progress import Progress
 from acquisition.recorded import recorded_config
 from acquisition.recorder_node import software_version
 from acquisition.sync import Synchronizer
+from processing.calibration import Calibration
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages
@@ -32,9 +34,12 @@ from recordings.viz import write_views
 OFFLINE_MAX_PENDING = 256
 
 
-def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str | None = None) -> dict[str, int]:
-    """Returns counts: volumes processed, localizations, sync problems by code."""
+def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str | None = None, calibration: Calibration | None = None) -> dict[str, int]:
+    """Returns counts: volumes processed, localizations, sync problems by code.
+    ``calibration`` replaces the recorded config's (and is recorded with the results)."""
     cfg = recorded_config(src)
+    if calibration is not None:
+        cfg = dataclasses.replace(cfg, calibration=calibration)
     s = cfg.name
     pipeline = Pipeline(cfg, backend)
     sync = Synchronizer(cfg.units, OFFLINE_MAX_PENDING)

@@ -23,6 +23,7 @@ import numpy as np
 from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute_backend, processing_box
 from processing import clutter, localization, motion
 from processing.beamform import BlockBeamformer, VolumeGrid, bmode_db
+from processing.calibration import Calibration
 from processing.transforms import apply_pose, invert_pose
 from recordings import tables
 
@@ -57,7 +58,7 @@ class VolumeResult:
 
 
 @dataclass(frozen=True)
-class _Member:
+class EnsembleMember:
     """What the ensemble keeps of a volume until it is filtered."""
 
     volume: int
@@ -89,7 +90,7 @@ class Pipeline:
         )
         self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None
-        self._ensemble: list[_Member] = []
+        self._ensemble: list[EnsembleMember] = []
         self._ffd: motion.FfdResult | None = None
         self._processed = 0
         self.wavenumber_rad_m = 4.0 * np.pi * seq.center_frequency_hz / seq.sound_speed_m_s  # pulse and echo
@@ -114,31 +115,47 @@ class Pipeline:
             filter_input = motion.warp_to_reference(iq, self.grid, est.matrix, self.wavenumber_rad_m)
             result = VolumeResult(index, iq, bmode, est.matrix, float(est.quality), p.motion, self._ffd if p.motion == MotionCorrection.TWO_STAGE else None)
         self._processed += 1
-        self._ensemble.append(_Member(index, filter_input, result.matrix, result.stage, result.ffd))
+        self._ensemble.append(EnsembleMember(index, filter_input, result.matrix, result.stage, result.ffd))
         return result
 
     def ready(self) -> bool:
         return len(self._ensemble) >= self.cfg.processing.svd_ensemble
 
+    def filter_ensemble(self) -> tuple[list[EnsembleMember], np.ndarray | None, dict]:
+        """Take the ensemble gathered so far and clutter-filter it: (its members, the
+        filtered IQ complex64 [volumes, nx, ny, nz] or None, filter info); an ensemble
+        shorter than MIN_ENSEMBLE is dropped unfiltered."""
+        block, self._ensemble = self._ensemble, []
+        if len(block) < MIN_ENSEMBLE:
+            return block, None, {"dropped_volumes": len(block)}
+        p = self.cfg.processing
+        stack = np.stack([m.iq for m in block])
+        if p.clutter == Clutter.ROBUST:
+            return block, clutter.robust_clutter_filter(stack), {"clutter": "robust"}
+        f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
+        return block, f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}
+
+    def find_bubbles(self, volume: np.ndarray, calibration: Calibration | None = None) -> np.ndarray:
+        """The bubbles (or a phantom's points) of one volume on this grid: float32 [N, 4],
+        x, y, z [m] in the frame the volume is on, and amplitude
+        (:func:`processing.localization.localize_bubbles`), by the session's calibration
+        unless another is given (``RAW`` for a phantom being calibrated)."""
+        seq = self.cfg.sequence
+        return localization.localize_bubbles(
+            volume, self.grid, seq.center_frequency_hz, seq.sound_speed_m_s, calibration or self.cfg.calibration,
+            directions=seq.directions(), element_pos_m=self.cfg.probe.element_positions(), f_number=self.cfg.processing.f_number,
+        )  # fmt: skip
+
     def localize(self) -> tuple[list[tuple[int, np.ndarray]], dict]:
         """Filter the ensemble gathered so far and localize in each of its volumes.
 
-        Returns ([(volume, float32 [N, 7] loc rows of SPEC section 4)], filter info);
-        an ensemble shorter than MIN_ENSEMBLE is dropped unfiltered."""
-        block, self._ensemble = self._ensemble, []
-        if len(block) < MIN_ENSEMBLE:
-            return [], {"dropped_volumes": len(block)}
-        seq, p = self.cfg.sequence, self.cfg.processing
-        stack = np.stack([m.iq for m in block])
-        if p.clutter == Clutter.ROBUST:
-            filtered_volumes, info = clutter.robust_clutter_filter(stack), {"clutter": "robust"}
-        else:
-            f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
-            filtered_volumes, info = f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}
-        geometry = {"echo_delay_s": p.echo_delay_s, "directions": seq.directions(), "element_pos_m": self.cfg.probe.element_positions(), "f_number": p.f_number}
+        Returns ([(volume, float32 [N, 7] loc rows of SPEC section 4)], filter info)."""
+        block, filtered_volumes, info = self.filter_ensemble()
+        if filtered_volumes is None:
+            return [], info
         out = []
         for r, vol in zip(block, filtered_volumes):
-            found = localization.localize_bubbles(vol, self.grid, seq.center_frequency_hz, seq.pulse_cycles, seq.sound_speed_m_s, **geometry)
+            found = self.find_bubbles(vol)
             if r.stage == MotionCorrection.NONE:
                 probe_frame = ref = found[:, :3]
             else:  # found in the reference frame (rigid): back to the probe frame, then through both stages

@@ -202,18 +202,28 @@ def receive_apodization(points_m: np.ndarray, element_pos_m: np.ndarray, f_numbe
     return np.where(rho2 < 1.0, (1.0 - rho2) ** 2, 0.0) * d[..., 2] / np.linalg.norm(d, axis=-1)
 
 
-def axial_scale(points_m: np.ndarray, directions: np.ndarray, element_pos_m: np.ndarray, f_number: float) -> np.ndarray:
-    """d(echo time)/dz in units of 2/c at each point [n], for the compounded image.
+def delay_shift(points_m: np.ndarray, directions: np.ndarray, element_pos_m: np.ndarray, f_number: float, sound_speed_m_s: float) -> np.ndarray:
+    """Where an echo that comes ``delta`` later than a point's own is imaged: at r + delta
+    * shift [n, 3], in m per s of delay.
 
-    tau = n_i.r / c + |r - p_e| / c grows with depth by (n_iz + cos theta_e) / c, less
-    than 2 / c for steered transmits and oblique receive paths: the beamformed axial PSF
-    is the pulse stretched by 1 / scale (about 3.5 % at the paper's setup), and a depth
-    read off the pulse's own timing must be divided by it. Averaged over the transmits and
-    the receive apodization.
+    The compounded image of the delayed echo peaks where every transmit i and element e
+    sees it in step: (n_i + u_e) . shift = c, with u_e the unit vector from element e to
+    the point. The equations disagree (the paths' obliquities differ), and the coherent
+    sum settles on their least-squares solution weighted by the receive apodization. On
+    the axis the shift is about c / 2 along z, 3.5 % more for the paper's steered
+    transmits and oblique receive paths; off the axis it tilts toward
+    the mean receive path, so an agent's ring-up moves a bubble laterally too (4 um at
+    2.7 mm off the axis and 15 mm deep for the paper's 115 ns; the simulated bubble's
+    image moves about 7 um there: docs/results.md).
     """
     p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    w = receive_apodization(p, element_pos_m, f_number)
+    n = np.asarray(directions, dtype=np.float64)
+    w = receive_apodization(p, element_pos_m, f_number)  # [points, elements]
     d = p[:, None, :] - np.asarray(element_pos_m, dtype=np.float64)[None, :, :]
-    cos_rx = d[..., 2] / np.linalg.norm(d, axis=-1)
-    rx = np.sum(w * cos_rx, axis=1) / np.maximum(np.sum(w, axis=1), 1e-30)
-    return 0.5 * (float(np.mean(np.asarray(directions)[:, 2])) + rx)
+    u = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    n_sum, nn = n.sum(axis=0), n.T @ n
+    wu = np.einsum("pe,pei->pi", w, u)
+    a = len(n) * np.einsum("pe,pei,pej->pij", w, u, u) + n_sum[None, :, None] * wu[:, None, :] + wu[:, :, None] * n_sum[None, None, :]
+    a += w.sum(axis=1)[:, None, None] * nn[None]
+    b = w.sum(axis=1)[:, None] * n_sum[None, :] + len(n) * wu
+    return sound_speed_m_s * (np.linalg.pinv(a) @ b[..., None])[..., 0]  # minimum norm where the paths leave an axis free

@@ -15,20 +15,23 @@
    bright bubble; a peak is taken for one, and dropped, when a peak brighter by
    1 / ``sidelobe_level`` lies within ``sidelobe_radius_m``. A real bubble that much
    dimmer next to a bright one is lost with them (indistinguishable from a side lobe).
-3. Axial position by the onset method (Christensen-Jeffries et al., IEEE TUFFC 64(11),
+3. Off the grid: detection needs only the voxels, but each bubble's position is read
+   from the volume at full precision. The IQ with its carrier taken out (the baseband)
+   is sampled well above its band by the voxels (laterally the aperture's, axially the
+   pulse's), so a cubic spline through it gives the complex field between them; the
+   envelope's maximum is found on that interpolant by parabolic steps down to
+   4/1000 of a voxel. On linear point targets at 90 dB channel SNR the peak lies within
+   2 um of the target laterally (docs/results.md).
+4. Axial position by the onset method (Christensen-Jeffries et al., IEEE TUFFC 64(11),
    2017): a bubble's echo lengthens and its peak moves later with its nonlinear response,
    while its leading edge stays tied to the arrival of the pulse. The shallow-side
-   crossing of ``onset_fraction`` of the axial profile's peak is found by linear
-   interpolation, then moved down by the constant onset-to-centre depth of the known
-   two-way pulse envelope (:func:`onset_offset_m`).
-4. Lateral and elevational positions by a Gaussian fit: a least-squares parabola through
-   log envelope over +-``half_window`` voxels along each axis, weighted by the squared
-   envelope so that the low-SNR flanks count less (Guo, IEEE Signal Process. Mag. 28(5),
-   2011). It is closed-form (no iterations per bubble), close to the Cramer-Rao bound for
-   near-Gaussian main lobes (Sobolewski et al., IEEE TUFFC 2024), and takes each axis'
-   width from the data, which matters here because the lateral PSF widens from 0.9 to
-   1.3 mm across the field. A weighted centroid would be pulled toward the voxel centre
-   by its truncated window, and radial symmetry assumes a round PSF.
+   crossing of ``onset_fraction`` of the peak, on the interpolated axial line through
+   the peak, is the raw depth.
+5. Calibration (:mod:`processing.calibration`): the raw estimates (peak x, y; onset
+   depth) become positions by the onset-to-centre offset and the scales measured on a
+   point phantom (``ulaop calibrate``), and the agent's echo delay is taken out along
+   the direction in which a later echo moves the compounded image
+   (:func:`processing.acoustics.delay_shift`; off the axis that has a lateral part).
 
 Volumes are [nx, ny, nz] (SPEC section 1: z fastest) on a :class:`VolumeGrid`.
 Localizations are float32 [N, 4]: x, y, z [m] in the volume's frame and the envelope
@@ -37,13 +40,13 @@ amplitude at the fitted peak (the volume's units).
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
-from scipy.ndimage import maximum_filter
+from scipy.ndimage import map_coordinates, maximum_filter, spline_filter
 from scipy.spatial import cKDTree
 
 from processing import acoustics
 from processing.beamform import VolumeGrid
+from processing.calibration import Calibration
 
 DEFAULT_THRESHOLD = 5.0  # x noise RMS: 14 dB, false alarms exp(-25) = 1.4e-11 per voxel
 DEFAULT_ISOLATION_M = 1.0e-3  # about one lateral PSF width (0.9-1.3 mm) and the axial one (0.9 mm)
@@ -51,7 +54,10 @@ DEFAULT_ISOLATION_RATIO = 0.2  # -14 dB: neighbours dimmer than this do not dist
 DEFAULT_SIDELOBE_RADIUS_M = 5.0e-3
 DEFAULT_SIDELOBE_LEVEL = 0.1  # -20 dB, above the -23 dB worst side lobe measured
 DEFAULT_ONSET_FRACTION = 0.5  # the -6 dB leading edge: steep (precise) yet early in the echo
-DEFAULT_HALF_WINDOW = 2  # voxels each side in the Gaussian fits
+EDGE_VOXELS = 2  # peaks closer to a face are dropped: the spline needs voxels beyond them
+FINE_STEPS = (0.5, 0.25, 0.12, 0.06, 0.03, 0.015, 0.008, 0.004)  # voxels, the peak search's
+ONSET_STEP = 0.05  # voxels between samples of the leading edge
+ONSET_SPAN = 12.0  # voxels searched above the peak for the onset (the pulse's is ~4 deep)
 _SQRT_LN2 = np.sqrt(np.log(2.0))
 
 
@@ -73,107 +79,64 @@ def onset_offset_m(center_frequency_hz: float, pulse_cycles: float, sound_speed_
     return float(-np.interp(fraction, env, t) * sound_speed_m_s / 2.0)
 
 
-@nb.njit(cache=True, fastmath=True)
-def _gaussian_vertex(profile):
-    """Weighted least-squares parabola through log(profile) at u = -h..h.
-
-    Returns (opens downward, vertex u, log value at the vertex, log value of the fit at
-    u = 0). A flag, not NaN: fastmath assumes finite values.
-    """
-    h = (profile.size - 1) // 2
-    s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
-    for i in range(profile.size):
-        u = float(i - h)
-        y = max(profile[i], 1e-30)
-        w = y * y
-        ly = np.log(y)
-        s0 += w
-        s1 += w * u
-        s2 += w * u * u
-        s3 += w * u * u * u
-        s4 += w * u * u * u * u
-        t0 += w * ly
-        t1 += w * u * ly
-        t2 += w * u * u * ly
-    # normal equations [[s4 s3 s2] [s3 s2 s1] [s2 s1 s0]] (a, b, c) = (t2, t1, t0), Cramer's rule
-    det = s4 * (s2 * s0 - s1 * s1) - s3 * (s3 * s0 - s1 * s2) + s2 * (s3 * s1 - s2 * s2)
-    a = (t2 * (s2 * s0 - s1 * s1) - s3 * (t1 * s0 - s1 * t0) + s2 * (t1 * s1 - s2 * t0)) / det
-    b = (s4 * (t1 * s0 - s1 * t0) - t2 * (s3 * s0 - s1 * s2) + s2 * (s3 * t0 - t1 * s2)) / det
-    c = (s4 * (s2 * t0 - t1 * s1) - s3 * (s3 * t0 - t1 * s2) + t2 * (s3 * s1 - s2 * s2)) / det
-    if a >= 0.0:
-        return False, 0.0, 0.0, 0.0
-    return True, -b / (2.0 * a), c - b * b / (4.0 * a), c
+def _spline_coefficients(volume: np.ndarray, grid: VolumeGrid, wavenumber_rad_m: float) -> list[np.ndarray]:
+    """Cubic B-spline coefficients of the volume's baseband (real and imaginary parts):
+    the IQ with its carrier exp(j wavenumber z) taken out varies slowly (its axial band
+    is the pulse's, a fraction of the carrier's; laterally the aperture's), so a cubic
+    spline through the voxels follows it far below the voxel size. An envelope (real)
+    volume is taken as its own baseband."""
+    if np.iscomplexobj(volume):
+        base = np.asarray(volume) * np.exp(-1j * wavenumber_rad_m * grid.axes()[2])[None, None, :]
+        parts = [base.real, base.imag]
+    else:
+        parts = [np.asarray(volume)]
+    return [spline_filter(np.asarray(p, np.float64), order=3, mode="mirror") for p in parts]
 
 
-@nb.njit(cache=True, fastmath=True)
-def _axis_fit(env, ix, iy, iz, axis, profile):
-    """:func:`_gaussian_vertex` of the profile through voxel (ix, iy, iz) along ``axis``."""
-    h = (profile.size - 1) // 2
-    for i in range(profile.size):
-        d = i - h
-        profile[i] = env[ix + d, iy, iz] if axis == 0 else (env[ix, iy + d, iz] if axis == 1 else env[ix, iy, iz + d])
-    return _gaussian_vertex(profile)
+def _envelope_at(coefficients: list[np.ndarray], u: np.ndarray) -> np.ndarray:
+    """Envelope at voxel coordinates u [..., 3] (fractional), from the spline coefficients."""
+    flat = u.reshape(-1, 3).T
+    parts = [map_coordinates(c, flat, order=3, mode="mirror", prefilter=False) for c in coefficients]
+    env = np.sqrt(sum(p * p for p in parts))
+    return env.reshape(u.shape[:-1])
 
 
-@nb.njit(cache=True, fastmath=True)
-def _log_parabola_crossing(e0, e1, e2, level):
-    """Where, in [0, 1] samples after e0, the edge through e0 < level <= e1 crosses level.
-
-    The log envelope of a Gaussian-like echo is a parabola: through (0, 1, 2) it gives the
-    crossing without the bias a straight line has on the convex foot of the edge (about
-    -6 um on the paper's 100 um axial voxels). Falls back to the straight line when the
-    three samples are not log-concave or a sample is not positive.
-    """
-    lin = (level - e0) / (e1 - e0)
-    if e0 <= 0.0 or e1 <= 0.0 or e2 <= 0.0:
-        return lin
-    y0, y1, y2, t = np.log(e0), np.log(e1), np.log(e2), np.log(level)
-    a = 0.5 * (y2 - 2.0 * y1 + y0)
-    b = y1 - y0 - a
-    if a >= 0.0:
-        return lin
-    disc = b * b - 4.0 * a * (y0 - t)
-    if disc < 0.0:
-        return lin
-    u = (-b + np.sqrt(disc)) / (2.0 * a)  # the rising branch's root (a < 0: the smaller root)
-    if u < 0.0 or u > 1.0:
-        u = (-b - np.sqrt(disc)) / (2.0 * a)
-    return u if 0.0 <= u <= 1.0 else lin
+def _fine_peaks(coefficients: list[np.ndarray], start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The envelope's maximum near each start [n, 3] (voxel coordinates): coordinate-wise
+    parabolic steps through the interpolated envelope, halved until a few thousandths of
+    a voxel. Returns (coordinates [n, 3], envelope there [n])."""
+    u = start.astype(np.float64).copy()
+    for h in FINE_STEPS:
+        for axis in range(3):
+            probe = np.repeat(u[:, None, :], 3, axis=1)
+            probe[:, 0, axis] -= h
+            probe[:, 2, axis] += h
+            e_lo, e_mid, e_hi = _envelope_at(coefficients, probe).T
+            curvature = e_lo - 2.0 * e_mid + e_hi
+            step = np.where(curvature < 0.0, 0.5 * h * (e_lo - e_hi) / np.where(curvature < 0.0, curvature, -1.0), np.sign(e_hi - e_lo) * h)
+            u[:, axis] += np.clip(step, -h, h)
+    return u, _envelope_at(coefficients, u)
 
 
-@nb.njit(cache=True, fastmath=True, nogil=True)
-def _refine_peaks(env, peaks, half_window, fraction):
-    """Sub-voxel (x, y, z-onset) voxel coordinates and peak amplitude of each peak.
-
-    Returns (float64 [n, 4], bool [n]): false where the peak's window or its onset leaves
-    the volume, or a fit's vertex lies beyond the neighbouring voxels (not a clean peak).
-    """
-    nx, ny, nz = env.shape
-    h = half_window
-    out = np.zeros((peaks.shape[0], 4))
-    ok = np.zeros(peaks.shape[0], np.bool_)
-    profile = np.empty(2 * h + 1)
-    for p in range(peaks.shape[0]):
-        ix, iy, iz = peaks[p, 0], peaks[p, 1], peaks[p, 2]
-        if ix < h or iy < h or iz < h or ix + h >= nx or iy + h >= ny or iz + h >= nz:
-            continue
-        ok_x, ux, log_x, fit0_x = _axis_fit(env, ix, iy, iz, 0, profile)
-        ok_y, uy, log_y, fit0_y = _axis_fit(env, ix, iy, iz, 1, profile)
-        ok_z, uz, log_z, _ = _axis_fit(env, ix, iy, iz, 2, profile)
-        if not (ok_x and ok_y and ok_z and abs(ux) <= 1.0 and abs(uy) <= 1.0 and abs(uz) <= 1.0):
-            continue
-        level = fraction * np.exp(log_z)
-        k = iz - 1
-        while k >= 0 and env[ix, iy, k] >= level:
-            k -= 1
-        if k < 0:
-            continue  # leading edge outside the volume
-        out[p, 0] = ix + ux
-        out[p, 1] = iy + uy
-        out[p, 2] = k + _log_parabola_crossing(env[ix, iy, k], env[ix, iy, k + 1], env[ix, iy, k + 2], level)
-        out[p, 3] = np.exp(log_z + (log_x - fit0_x) + (log_y - fit0_y))
-        ok[p] = True
-    return out, ok
+def _fine_onsets(coefficients: list[np.ndarray], peak: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Axial voxel coordinate where the envelope, going up from each peak [n, 3] along z,
+    first falls below ``level`` [n]: sampled every ONSET_STEP voxel, the crossing linearly
+    interpolated between samples (exact to well under a micrometre at that step). NaN
+    where the leading edge leaves the volume."""
+    steps = np.arange(0.0, ONSET_SPAN + ONSET_STEP / 2, ONSET_STEP)
+    line = np.repeat(peak[:, None, :], len(steps), axis=1)
+    line[:, :, 2] -= steps[None, :]
+    env = _envelope_at(coefficients, np.maximum(line, 0.0))
+    below = (env < level[:, None]) & (line[:, :, 2] >= 0.0)
+    first = np.argmax(below, axis=1)  # index of the first sample under the level (0: none)
+    out = np.full(len(peak), np.nan)
+    ok = below[np.arange(len(peak)), first] & (first > 0)
+    i = np.nonzero(ok)[0]
+    k = first[i]
+    e_above, e_below = env[i, k - 1], env[i, k]
+    frac = (e_above - level[i]) / (e_above - e_below)
+    out[i] = peak[i, 2] - (steps[k - 1] + frac * ONSET_STEP)
+    return out
 
 
 def isolated_peaks(positions_m: np.ndarray, amplitudes: np.ndarray, rules: tuple[tuple[float, float], ...]) -> np.ndarray:
@@ -199,8 +162,8 @@ def localize_bubbles(
     volume: np.ndarray,
     grid: VolumeGrid,
     center_frequency_hz: float,
-    pulse_cycles: float,
     sound_speed_m_s: float,
+    calibration: Calibration,
     threshold: float = DEFAULT_THRESHOLD,
     noise_level: float | None = None,
     isolation_m: float = DEFAULT_ISOLATION_M,
@@ -208,9 +171,7 @@ def localize_bubbles(
     sidelobe_radius_m: float = DEFAULT_SIDELOBE_RADIUS_M,
     sidelobe_level: float = DEFAULT_SIDELOBE_LEVEL,
     onset_fraction: float = DEFAULT_ONSET_FRACTION,
-    half_window: int = DEFAULT_HALF_WINDOW,
     *,
-    echo_delay_s: float = 0.0,
     directions: np.ndarray | None = None,
     element_pos_m: np.ndarray | None = None,
     f_number: float = 1.0,
@@ -219,43 +180,52 @@ def localize_bubbles(
 
     Parameters
     ----------
-    volume : clutter-filtered IQ, complex [nx, ny, nz], or its envelope (real, >= 0).
+    volume : clutter-filtered IQ, complex [nx, ny, nz] with the carrier's phase (as
+        beamformed), or its envelope (real, >= 0).
     grid : the volume's grid.
-    center_frequency_hz, pulse_cycles, sound_speed_m_s : the transmit, for the onset offset.
+    center_frequency_hz, sound_speed_m_s : the transmit, for the carrier.
+    calibration : from raw estimates (peak x, y; onset depth) to positions, measured on
+        a phantom at ``onset_fraction`` (:mod:`processing.calibration`); ``RAW`` gives
+        the raw estimates themselves.
     threshold : detection level in units of the noise RMS.
     noise_level : noise RMS of the volume (e.g. measured once per ensemble); None: robust
         estimate :func:`noise_rms` from this volume.
     isolation_m, isolation_ratio, sidelobe_radius_m, sidelobe_level : see the module
         notes; a radius of 0 turns its test off.
     onset_fraction : the fraction of the axial peak that marks the onset.
-    half_window : voxels each side of the peak in the lateral Gaussian fits.
-    echo_delay_s : how much later the agent's echo sets in than a linear scatterer's
-        (its ring-up), a property of the agent and the pulse measured on a calibration
-        target (``processing.echo_delay_s`` in the config).
-    directions, element_pos_m, f_number : the beamforming geometry; when given, the
-        onset-to-centre depth is divided by :func:`acoustics.axial_scale` at each
-        localization (the compounded PSF is stretched by steering and receive obliquity).
+    directions, element_pos_m, f_number : the beamforming geometry, along which the
+        agent's echo delay moves its image (:func:`acoustics.delay_shift`); without
+        them the delay is taken out along z at c / 2.
 
-    Peaks whose fit window or leading edge is cut by the volume's faces are dropped.
+    Peaks too close to the volume's faces (or whose leading edge leaves it) are dropped.
     Rows are in the peaks' voxel order (C order).
     """
-    env = np.abs(np.asarray(volume)).astype(np.float32, copy=False)
-    if env.shape != tuple(grid.shape):
-        raise ValueError(f"volume: shape {env.shape} does not match the grid's {tuple(grid.shape)}")
-    if half_window < 1:
-        raise ValueError(f"half_window: must be at least 1, got {half_window}")
+    vol = np.asarray(volume)
+    if vol.shape != tuple(grid.shape):
+        raise ValueError(f"volume: shape {vol.shape} does not match the grid's {tuple(grid.shape)}")
+    env = np.abs(vol).astype(np.float32, copy=False)
     level = threshold * (noise_rms(env) if noise_level is None else noise_level)
     peaks = np.argwhere((env == maximum_filter(env, size=3, mode="nearest")) & (env > level))
     rules = ((isolation_m, isolation_ratio), (sidelobe_radius_m, 1.0 / sidelobe_level))
     peaks = peaks[isolated_peaks(peaks * np.asarray(grid.spacing_m), env[tuple(peaks.T)], rules)]
-    fit, ok = _refine_peaks(env, peaks.astype(np.int64), int(half_window), float(onset_fraction))
-    fit = fit[ok]
-    out = np.empty((len(fit), 4), np.float32)
-    out[:, :3] = np.asarray(grid.origin_m) + fit[:, :3] * np.asarray(grid.spacing_m)
-    # the echo's onset lies (t_onset + delay) after the scatterer's echo time, i.e.
-    # (offset - delay c / 2) above it on the pulse's c / 2 scale, stretched by 1 / scale
-    offset = onset_offset_m(center_frequency_hz, pulse_cycles, sound_speed_m_s, onset_fraction) - echo_delay_s * sound_speed_m_s / 2.0
-    scale = 1.0 if directions is None or element_pos_m is None else acoustics.axial_scale(out[:, :3], directions, element_pos_m, f_number)
-    out[:, 2] += offset / scale
-    out[:, 3] = fit[:, 3]
+    shape = np.asarray(grid.shape)
+    inside = np.all((peaks >= EDGE_VOXELS) & (peaks < shape - EDGE_VOXELS), axis=1)
+    peaks = peaks[inside]
+    out = np.empty((0, 4), np.float32)
+    if len(peaks) == 0:
+        return out
+    coefficients = _spline_coefficients(vol, grid, 4.0 * np.pi * center_frequency_hz / sound_speed_m_s)
+    fine, amplitude = _fine_peaks(coefficients, peaks)
+    onset = _fine_onsets(coefficients, fine, onset_fraction * amplitude)
+    ok = np.all(np.abs(fine - peaks) <= 1.0, axis=1) & np.isfinite(onset)
+    fine[:, 2] = onset
+    fine, amplitude = fine[ok], amplitude[ok]
+    pos = calibration.apply(np.asarray(grid.origin_m) + fine * np.asarray(grid.spacing_m))
+    if calibration.echo_delay_s:
+        if directions is None or element_pos_m is None:
+            pos[:, 2] -= calibration.echo_delay_s * sound_speed_m_s / 2.0
+        else:
+            pos -= calibration.echo_delay_s * acoustics.delay_shift(pos, directions, element_pos_m, f_number, sound_speed_m_s)
+    out = np.empty((len(pos), 4), np.float32)
+    out[:, :3], out[:, 3] = pos, amplitude
     return out

@@ -3,14 +3,17 @@ beamformed as in test_beamform, on noise, and the super-resolution accumulation.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from acquisition.config import builtin_config_path, load_config
+from acquisition.config import builtin_config_path, load_config, shipped_calibration
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing import acoustics
 from processing.beamform import VolumeGrid, das_beamform, rf_to_iq
+from processing.calibration import Calibration
 from processing.localization import (
     DEFAULT_THRESHOLD,
     localize_bubbles,
@@ -66,9 +69,14 @@ def beamform(cfg, iq, fs_iq, grid):
     return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid)
 
 
+# the shipped calibration (measured on the simulated point phantom) for these linear
+# scatterers: no agent, so no echo delay
+LINEAR = dataclasses.replace(shipped_calibration(), echo_delay_s=0.0)
+
+
 def localize(cfg, volume, grid, **kwargs):
     seq = cfg.sequence
-    return localize_bubbles(volume, grid, seq.center_frequency_hz, seq.pulse_cycles, seq.sound_speed_m_s, **kwargs)
+    return localize_bubbles(volume, grid, seq.center_frequency_hz, seq.sound_speed_m_s, LINEAR, **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -77,12 +85,15 @@ def targets_iq(paper):
 
 
 @pytest.mark.parametrize("target, shift", TARGETS, ids=["on-axis", "off-axis", "deep-corner", "shallow-edge", "mid", "edge-x"])
-def test_isolated_bubbles_are_localized_within_a_tenth_of_a_wavelength(paper, targets_iq, target, shift):
+def test_isolated_points_are_localized_within_10_um_off_the_grid(paper, targets_iq, target, shift):
+    """The Gaussian / onset fit on these 125 x 125 x 62.5 um voxels left up to 22 um (with
+    the pulse model's onset offset); the peak and onset on the interpolated baseband,
+    with the shipped calibration, stay within 10 um at 20 dB channel SNR."""
     grid = box_grid(np.add(target, shift))
     loc = localize(paper, beamform(paper, *targets_iq, grid), grid)
     assert loc.dtype == np.float32 and loc.shape == (1, 4)
     err = loc[0, :3] - np.asarray(target)
-    assert np.all(np.abs(err) < WAVELENGTH / 10), f"error {err * 1e6} um"
+    assert np.all(np.abs(err) < 10e-6), f"error {err * 1e6} um"
     assert loc[0, 3] > 0
 
 
@@ -115,10 +126,10 @@ def test_false_alarms_stay_under_the_documented_rate_in_white_noise():
     assert noise_rms(np.abs(noise)) == pytest.approx(1.0, rel=0.01)
     grid = VolumeGrid((0.0, 0.0, 0.01), (1e-4, 1e-4, 5e-5), shape)
     k = 3.0
-    detections = localize_bubbles(noise, grid, F0, CYCLES, C, threshold=k, isolation_m=0.0, sidelobe_radius_m=0.0)
+    detections = localize_bubbles(noise, grid, F0, C, LINEAR, threshold=k, isolation_m=0.0, sidelobe_radius_m=0.0)
     assert 0 < len(detections) < 1.2 * np.exp(-(k**2)) * noise.size
     assert np.exp(-(DEFAULT_THRESHOLD**2)) * noise.size < 1e-4  # the default's expected count here
-    assert len(localize_bubbles(noise, grid, F0, CYCLES, C)) == 0
+    assert len(localize_bubbles(noise, grid, F0, C, LINEAR)) == 0
 
 
 def test_onset_of_the_known_pulse_envelope_gives_the_centre():
@@ -129,7 +140,7 @@ def test_onset_of_the_known_pulse_envelope_gives_the_centre():
     x, y, z = np.meshgrid(*grid.axes(), indexing="ij")
     axial = acoustics.two_way_pulse_envelope(2 * (z - centre[2]) / C, F0, CYCLES)
     volume = axial * np.exp(-0.5 * ((x - centre[0]) ** 2 + (y - centre[1]) ** 2) / 0.4e-3**2) + 1e-4
-    loc = localize_bubbles(volume, grid, F0, CYCLES, C)
+    loc = localize_bubbles(volume, grid, F0, C, Calibration(onset_offset_m=onset_offset_m(F0, CYCLES, C, 0.5)))
     assert loc.shape == (1, 4)
     np.testing.assert_allclose(loc[0, :3], centre, atol=2e-6)
     assert loc[0, 3] == pytest.approx(1.0, rel=1e-3)

@@ -1,5 +1,5 @@
 """The processing chain's glue against independent computations: the agent's echo delay
-in the shipped config, the compounded image's axial scale, and the motion-compensating
+in the shipped calibration, where a later echo is imaged, and the motion-compensating
 resampling of IQ volumes (known rigid motions of an analytic point spread function)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acquisition.config import builtin_config_path, load_config
+from acquisition.config import builtin_config_path, load_config, shipped_calibration
 from acquisition.simulation import session_physics
 from processing import acoustics
 from processing.beamform import VolumeGrid
@@ -23,7 +23,7 @@ def leading_edge_s(t: np.ndarray, envelope: np.ndarray, fraction: float) -> floa
     return float(t[i - 1] + (fraction - e[i - 1]) / (e[i] - e[i - 1]) * (t[i] - t[i - 1]))
 
 
-def test_paper_configs_echo_delay_is_the_simulated_agents_onset_delay():
+def test_shipped_calibrations_echo_delay_is_the_simulated_agents_onset_delay():
     cfg = load_config(builtin_config_path("paper"))
     w = session_physics(cfg).bubble_waveform
     t = w.t0_s + np.arange(w.env.size) / w.rate_hz
@@ -32,25 +32,33 @@ def test_paper_configs_echo_delay_is_the_simulated_agents_onset_delay():
     sigma = np.sqrt(2) * cfg.sequence.pulse_cycles / F0 / np.sqrt(8 * np.log(2))
     linear = np.exp(-0.5 * (t / sigma) ** 2)
     delay = leading_edge_s(t, np.abs(w.env), 0.5) - leading_edge_s(t, linear, 0.5)
-    assert cfg.processing.echo_delay_s == pytest.approx(delay, abs=2e-9)
+    assert cfg.calibration == shipped_calibration()
+    assert cfg.calibration.echo_delay_s == pytest.approx(delay, abs=2e-9)
 
 
-def test_axial_scale_is_the_mean_depth_rate_of_the_echo_time():
-    el = np.array([[0.0, 0.0, 0.0], [0.004, 0.0, 0.0]])
+def test_a_later_echo_is_imaged_along_the_weighted_least_squares_delay_shift():
+    el = np.array([[0.0, 0.0, 0.0], [0.004, 0.0, 0.0], [-0.004, 0.0, 0.0]])
     point = np.array([[0.0, 0.0, 0.01]])
     straight = np.array([[0.0, 0.0, 1.0]])
-    # one element under the point, f-number large enough to exclude the other
-    assert acoustics.axial_scale(point, straight, el, f_number=3.0)[0] == pytest.approx(1.0)
-    # a steered transmit and both elements, weighted by the apodization
-    steered = acoustics.plane_wave_directions(np.radians([[10.0, 0.0]]))
-    w = acoustics.receive_apodization(point, el, 0.5)[0]
-    cos_rx = 0.01 / np.hypot(np.array([0.0, 0.004]), 0.01)
-    expected = 0.5 * (np.cos(np.radians(10.0)) + np.sum(w * cos_rx) / np.sum(w))
-    assert acoustics.axial_scale(point, steered, el, f_number=0.5)[0] == pytest.approx(expected)
-    # the numbers of the check: the depth rate of tau, by finite differences
-    dz = 1e-7
-    tau = lambda z: steered[0, 2] * z / C + np.linalg.norm(np.array([0.0, 0.0, z]) - el[1]) / C  # noqa: E731
-    assert (tau(0.01 + dz) - tau(0.01 - dz)) / (2 * dz) == pytest.approx((np.cos(np.radians(10.0)) + cos_rx[1]) / C)
+    # one element under the point (f-number large enough to exclude the others), one
+    # straight transmit: the two-way path grows by 2 dz, so a delay moves it c / 2 deep
+    np.testing.assert_allclose(acoustics.delay_shift(point, straight, el, 3.0, C)[0], [0.0, 0.0, C / 2], atol=1e-9)
+    # steered transmits and all three elements: tau_ie(r + shift d) = tau_ie(r) + d in the
+    # least-squares sense, weighted by the apodization: the normal equations, solved here
+    # by lstsq on the explicitly stacked rows (n_i + u_e) sqrt(w_e)
+    steered = acoustics.plane_wave_directions(np.radians([[10.0, 0.0], [-5.0, 3.0], [0.0, 0.0]]))
+    w = acoustics.receive_apodization(point, el, 0.4)[0]
+    u = (point[0] - el) / np.linalg.norm(point[0] - el, axis=1)[:, None]
+    rows = np.array([(n + u[e]) * np.sqrt(w[e]) for n in steered for e in range(len(el))])
+    rhs = np.array([C * np.sqrt(w[e]) for _ in steered for e in range(len(el))])
+    expected = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+    np.testing.assert_allclose(acoustics.delay_shift(point, steered, el, 0.4, C)[0], expected, rtol=1e-9)
+    # and what the rows mean: tau of the shifted point, by finite differences
+    d = 1e-9
+    tau = lambda r, n, e: n @ r / C + np.linalg.norm(r - el[e]) / C  # noqa: E731
+    for n in steered:
+        for e in range(len(el)):
+            assert (tau(point[0] + d * expected, n, e) - tau(point[0], n, e)) / d == pytest.approx((n + u[e]) @ expected / C, rel=1e-5)
 
 
 def psf_volume(grid: VolumeGrid, centre: np.ndarray, wavenumber: float) -> np.ndarray:

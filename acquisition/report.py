@@ -47,11 +47,22 @@ class ErrorTable:
     precision: float
     n_true: int
     n_loc: int
+    false: int = 0  # localizations paired with no bubble at all (of any vessel)
+
+    @property
+    def jaccard(self) -> float:
+        """PALA's Jaccard index (Heiles et al., Nat. Biomed. Eng. 2022): TP / (TP + FN + FP),
+        with this row's bubbles for TP and FN and every unpaired localization for FP."""
+        tp = self.errors_m.size
+        return tp / max(self.n_true + self.false, 1)
 
     def row(self) -> dict[str, float]:
         e = self.errors_m * 1e6
         stat = (lambda f: float(f(e))) if e.size else (lambda f: float("nan"))
-        return {"mean_um": stat(np.mean), "p75_um": stat(lambda a: np.percentile(a, 75)), "max_um": stat(np.max), "recall": self.recall, "precision": self.precision, "paired": int(e.size)}
+        return {
+            "mean_um": stat(np.mean), "p75_um": stat(lambda a: np.percentile(a, 75)), "max_um": stat(np.max), "rmse_um": stat(lambda a: np.sqrt(np.mean(a**2))),
+            "recall": self.recall, "precision": self.precision, "jaccard": self.jaccard, "paired": int(e.size),
+        }  # fmt: skip
 
 
 def read_results(path: Path, session: str) -> Recorded:
@@ -104,7 +115,7 @@ def error_table(rec: Recorded, gate_m: float, vessel: int | None) -> ErrorTable:
         hit_true += int(sel.sum())
         errors.append(d[sel])
     errs = np.concatenate(errors) if errors else np.zeros(0)
-    return ErrorTable(errs, hit_true / max(n_true, 1), hit_loc / max(n_loc, 1), n_true, n_loc)
+    return ErrorTable(errs, hit_true / max(n_true, 1), hit_loc / max(n_loc, 1), n_true, n_loc, n_loc - hit_loc)
 
 
 def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
@@ -176,9 +187,15 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
     if est is not None:
         lines.append(f"- motion estimate vs truth (displacement over the box): RMS {est[0]:.1f} um, max {est[1]:.1f} um")
     if rows:
-        lines += ["", "| bubbles | mean error [um] | 75th percentile [um] | max [um] | recall | precision | paired |", "|---|---|---|---|---|---|---|"]
-        lines += [f"| {n} | {r['mean_um']:.1f} | {r['p75_um']:.1f} | {r['max_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['paired']} |" for n, r in rows.items()]
-        lines += ["", f"Pairing: one-to-one within lambda/2 = {gate * 1e6:.0f} um; precision over all localizations, recall over the true bubbles of the row's vessel in processed volumes."]
+        lines += ["", "| bubbles | mean error [um] | 75th percentile [um] | max [um] | RMSE [um] | recall | precision | Jaccard | paired |", "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"| {n} | {r['mean_um']:.1f} | {r['p75_um']:.1f} | {r['max_um']:.1f} | {r['rmse_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['jaccard']:.2f} | {r['paired']} |"
+            for n, r in rows.items()
+        ]
+        lines += [
+            "",
+            f"Pairing: one-to-one within lambda/2 = {gate * 1e6:.0f} um (Hungarian assignment on the distances); precision over all localizations, recall over the true bubbles of the row's vessel in processed volumes; Jaccard TP / (TP + FN + FP), FP every unpaired localization.",
+        ]
     lines += ["", "![super-resolved MIPs](sr_mips.png)", "![motion](motion.png)"] + (["![errors](errors.png)"] if rows else [])
     (out / "index.md").write_text("\n".join(lines) + "\n")
     return rows

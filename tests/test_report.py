@@ -33,6 +33,8 @@ def test_error_table_counts_recall_precision_and_errors_per_vessel():
     assert s.errors_m == pytest.approx([5e-6], abs=1e-8)
     row = s.row()
     assert row["mean_um"] == pytest.approx(5.0, abs=0.01) and row["paired"] == 1
+    # PALA's Jaccard index: 1 hit / (1 hit + 1 miss + 1 false localization)
+    assert row["jaccard"] == pytest.approx(1 / 3) and row["rmse_um"] == pytest.approx(5.0, abs=0.01)
     everything = error_table(rec, GATE, vessel=None)
     assert everything.n_true == 3 and everything.recall == pytest.approx(1 / 3)
 
@@ -62,6 +64,8 @@ def test_the_report_of_a_recording_with_localizations_has_its_table_and_figures(
     rows = write_report(path, tmp_path / "report")
     assert rows["S vessel"]["paired"] == 2 and rows["S vessel"]["mean_um"] == pytest.approx(5.0, abs=0.01)
     assert rows["all bubbles"]["precision"] == pytest.approx(0.5)
+    # errors 5 um in both volumes: the RMSE is theirs too; Jaccard 2 / (2 + 0 + 2)
+    assert rows["S vessel"]["rmse_um"] == pytest.approx(5.0, abs=0.01) and rows["S vessel"]["jaccard"] == pytest.approx(0.5)
     assert "| S vessel |" in (tmp_path / "report" / "index.md").read_text()
     for png in ("sr_mips.png", "motion.png", "errors.png"):
         assert (tmp_path / "report" / png).stat().st_size > 1000

@@ -22,6 +22,7 @@ from acquisition.config import builtin_config_path
 from acquisition.pipeline import processing_grid
 from acquisition.recorded import recorded_config
 from acquisition.report import error_table, motion_error_um, read_results
+from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 
 RUNS = (  # name, [sim] motion, [processing] motion, the paper's mean / p75 error [um]
     ("no motion", "none", "none", (7.5, 11.0)),
@@ -62,16 +63,24 @@ def main(argv=None) -> list[dict]:
         ulaop("report", str(processed), "--out", str(out / f"report-{name}"))
         cfg = recorded_config(processed)
         results = read_results(processed, cfg.name)
-        s_vessel = error_table(results, cfg.sequence.wavelength_m / 2, 2).row()
+        s_vessel = error_table(results, cfg.sequence.wavelength_m / 2, VESSEL_S).row()
+        y_vessel = error_table(results, cfg.sequence.wavelength_m / 2, VESSEL_Y).row()
         motion = motion_error_um(results, processing_grid(cfg))
-        rows.append({"run": label, "paper_mean_um": paper[0], "paper_p75_um": paper[1], **s_vessel, "motion_rms_um": motion[0] if motion else None})
-    print("\n| run | mean error [um] (paper) | 75th percentile [um] (paper) | max [um] | recall | precision | paired | motion RMS [um] |")
-    print("|---|---|---|---|---|---|---|---|")
+        rows.append({"run": label, "paper_mean_um": paper[0], "paper_p75_um": paper[1], **s_vessel, "y": y_vessel, "motion_rms_um": motion[0] if motion else None})
+    print("\nS vessel:\n")
+    print("| run | mean error [um] (paper) | 75th percentile [um] (paper) | max [um] | RMSE [um] | recall | precision | Jaccard | paired | motion RMS [um] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         motion = f"{r['motion_rms_um']:.1f}" if r["motion_rms_um"] is not None else "-"
         print(
-            f"| {r['run']} | {r['mean_um']:.1f} ({r['paper_mean_um']:g}) | {r['p75_um']:.1f} ({r['paper_p75_um']:g}) | {r['max_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['paired']} | {motion} |"
+            f"| {r['run']} | {r['mean_um']:.1f} ({r['paper_mean_um']:g}) | {r['p75_um']:.1f} ({r['paper_p75_um']:g}) | {r['max_um']:.1f} | {r['rmse_um']:.1f} | {r['recall']:.2f} | {r['precision']:.2f} | {r['jaccard']:.2f} | {r['paired']} | {motion} |"
         )
+    print("\nY vessel:\n")
+    print("| run | mean error [um] | 75th percentile [um] | max [um] | RMSE [um] | recall | Jaccard | paired |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        y = r["y"]
+        print(f"| {r['run']} | {y['mean_um']:.1f} | {y['p75_um']:.1f} | {y['max_um']:.1f} | {y['rmse_um']:.1f} | {y['recall']:.2f} | {y['jaccard']:.2f} | {y['paired']} |")
     return rows
 
 

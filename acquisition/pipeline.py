@@ -135,15 +135,16 @@ class Pipeline:
         f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
         return block, f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}
 
-    def find_bubbles(self, volume: np.ndarray, calibration: Calibration | None = None) -> np.ndarray:
+    def find_bubbles(self, volume: np.ndarray, calibration: Calibration | None = None, valid: np.ndarray | None = None) -> np.ndarray:
         """The bubbles (or a phantom's points) of one volume on this grid: float32 [N, 4],
         x, y, z [m] in the frame the volume is on, and amplitude
         (:func:`processing.localization.localize_bubbles`), by the session's calibration
-        unless another is given (``RAW`` for a phantom being calibrated)."""
+        unless another is given (``RAW`` for a phantom being calibrated); ``valid``: the
+        voxels with data in every volume of the ensemble."""
         seq = self.cfg.sequence
         return localization.localize_bubbles(
             volume, self.grid, seq.center_frequency_hz, seq.sound_speed_m_s, calibration or self.cfg.calibration,
-            directions=seq.directions(), element_pos_m=self.cfg.probe.element_positions(), f_number=self.cfg.processing.f_number,
+            directions=seq.directions(), element_pos_m=self.cfg.probe.element_positions(), f_number=self.cfg.processing.f_number, valid=valid,
         )  # fmt: skip
 
     def localize(self) -> tuple[list[tuple[int, np.ndarray]], dict]:
@@ -153,9 +154,13 @@ class Pipeline:
         block, filtered_volumes, info = self.filter_ensemble()
         if filtered_volumes is None:
             return [], info
+        # motion compensation fills zeros where a volume's field does not reach
+        valid = np.ones(self.grid.shape, bool)
+        for m in block:
+            valid &= m.iq != 0
         out = []
         for r, vol in zip(block, filtered_volumes):
-            found = self.find_bubbles(vol)
+            found = self.find_bubbles(vol, valid=valid)
             if r.stage == MotionCorrection.NONE:
                 probe_frame = ref = found[:, :3]
             else:  # found in the reference frame (rigid): back to the probe frame, then through both stages

@@ -41,7 +41,7 @@ amplitude at the fitted peak (the volume's units).
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import map_coordinates, maximum_filter, spline_filter
+from scipy.ndimage import binary_erosion, map_coordinates, maximum_filter, spline_filter
 from scipy.spatial import cKDTree
 
 from processing import acoustics
@@ -54,7 +54,7 @@ DEFAULT_ISOLATION_RATIO = 0.2  # -14 dB: neighbours dimmer than this do not dist
 DEFAULT_SIDELOBE_RADIUS_M = 5.0e-3
 DEFAULT_SIDELOBE_LEVEL = 0.1  # -20 dB, above the -23 dB worst side lobe measured
 DEFAULT_ONSET_FRACTION = 0.5  # the -6 dB leading edge: steep (precise) yet early in the echo
-EDGE_VOXELS = 2  # peaks closer to a face are dropped: the spline needs voxels beyond them
+EDGE_VOXELS = 2  # peaks closer to a face or an invalid voxel are dropped: the spline needs voxels beyond them
 FINE_STEPS = (0.5, 0.25, 0.12, 0.06, 0.03, 0.015, 0.008, 0.004)  # voxels, the peak search's
 ONSET_STEP = 0.05  # voxels between samples of the leading edge
 ONSET_SPAN = 12.0  # voxels searched above the peak for the onset (the pulse's is ~4 deep)
@@ -175,6 +175,7 @@ def localize_bubbles(
     directions: np.ndarray | None = None,
     element_pos_m: np.ndarray | None = None,
     f_number: float = 1.0,
+    valid: np.ndarray | None = None,
 ) -> np.ndarray:
     """Isolated microbubbles of one volume, float32 [N, 4]: x, y, z [m], amplitude.
 
@@ -196,8 +197,13 @@ def localize_bubbles(
     directions, element_pos_m, f_number : the beamforming geometry, along which the
         agent's echo delay moves its image (:func:`acoustics.delay_shift`); without
         them the delay is taken out along z at c / 2.
+    valid : bool [nx, ny, nz], the voxels whose data is whole (a motion-compensated
+        ensemble: those inside the probe's field in every volume; outside, the resampling
+        filled zeros, and the filter's residual at that border makes false peaks);
+        None: all of them.
 
-    Peaks too close to the volume's faces (or whose leading edge leaves it) are dropped.
+    Peaks within EDGE_VOXELS of the volume's faces or of an invalid voxel (or whose
+    leading edge leaves the volume) are dropped.
     Rows are in the peaks' voxel order (C order).
     """
     vol = np.asarray(volume)
@@ -208,9 +214,9 @@ def localize_bubbles(
     peaks = np.argwhere((env == maximum_filter(env, size=3, mode="nearest")) & (env > level))
     rules = ((isolation_m, isolation_ratio), (sidelobe_radius_m, 1.0 / sidelobe_level))
     peaks = peaks[isolated_peaks(peaks * np.asarray(grid.spacing_m), env[tuple(peaks.T)], rules)]
-    shape = np.asarray(grid.shape)
-    inside = np.all((peaks >= EDGE_VOXELS) & (peaks < shape - EDGE_VOXELS), axis=1)
-    peaks = peaks[inside]
+    whole = np.ones(env.shape, bool) if valid is None else np.asarray(valid, bool)
+    inside = binary_erosion(whole, structure=np.ones((2 * EDGE_VOXELS + 1,) * 3, bool), border_value=0)
+    peaks = peaks[inside[tuple(peaks.T)]]
     out = np.empty((0, 4), np.float32)
     if len(peaks) == 0:
         return out

@@ -132,6 +132,21 @@ def test_false_alarms_stay_under_the_documented_rate_in_white_noise():
     assert len(localize_bubbles(noise, grid, F0, C, LINEAR)) == 0
 
 
+def test_a_peak_next_to_voxels_without_data_is_dropped():
+    """Motion compensation fills zeros where a volume's field does not reach: the clutter
+    filter's residual at that border is no bubble, so peaks near it are not taken."""
+    grid = VolumeGrid((-1e-3, -1e-3, 0.018), (1e-4, 1e-4, 5e-5), (21, 21, 81))
+    x, y, z = np.meshgrid(*grid.axes(), indexing="ij")
+    volume = np.exp(-0.5 * (x**2 + y**2) / 0.3e-3**2 - 0.5 * ((z - 0.02) / 0.2e-3) ** 2) + 1e-4
+    cal = Calibration(onset_offset_m=onset_offset_m(F0, CYCLES, C, 0.5))
+    assert len(localize_bubbles(volume, grid, F0, C, cal)) == 1
+    valid = np.ones(grid.shape, bool)
+    valid[13:] = False  # 3 voxels beyond the peak at x index 10
+    assert len(localize_bubbles(volume, grid, F0, C, cal, valid=valid)) == 1
+    valid[12:] = False  # 2 voxels beyond: within EDGE_VOXELS
+    assert len(localize_bubbles(volume, grid, F0, C, cal, valid=valid)) == 0
+
+
 def test_onset_of_the_known_pulse_envelope_gives_the_centre():
     """A volume whose axial profile is the two-way envelope mapped to depth by c / 2 (and
     Gaussian laterally) is localized at its centre: the onset offset is that envelope's."""

@@ -37,6 +37,7 @@ import numpy as np
 import scipy.fft
 import scipy.linalg
 import scipy.sparse
+from scipy.ndimage import spline_filter
 
 from processing.beamform import VolumeGrid
 from processing.transforms import apply_pose, invert_pose, pose_matrix
@@ -534,9 +535,12 @@ def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wave
     Motion compensation before the clutter filter: in the reference frame tissue stays put,
     so it keeps to the SVD's first components while the probe moves. The beamformed IQ
     carries the carrier's phase, about exp(j wavenumber z) with wavenumber = 2 k (pulse
-    and echo), which varies by ~pi per axial voxel; it is taken out before the trilinear
-    interpolation and put back at the sampled depth, so only the slowly varying envelope
-    is interpolated. Voxels whose source lies outside the volume are 0.
+    and echo), which varies by ~pi per axial voxel; it is taken out before the
+    interpolation and put back at the sampled depth, so only the slowly varying baseband
+    is interpolated, by a cubic B-spline: trilinear weights blur and skew the point
+    spread function between voxels, which the localizer then reads (the corrected
+    paper session's mean error was 1.8x the still probe's with them; docs/results.md).
+    Voxels whose source lies outside the volume are 0.
 
     iq : complex64 [nx, ny, nz] on ``grid`` (volume k's probe frame); matrix : M_k [4, 4].
     """
@@ -545,16 +549,38 @@ def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wave
         raise ValueError(f"iq: expected complex {tuple(grid.shape)}, got {v.dtype} {v.shape}")
     inv = invert_pose(_checked_pose(matrix, "matrix"))
     zs = grid.axes()[2]
-    base = (v * np.exp(-1j * wavenumber_rad_m * zs)[None, None, :]).astype(np.complex64)
+    base = v * np.exp(-1j * wavenumber_rad_m * zs)[None, None, :]
+    coef = spline_filter(base.real.astype(np.float64), order=3, mode="mirror") + 1j * spline_filter(base.imag.astype(np.float64), order=3, mode="mirror")
     out = np.empty(grid.shape, np.complex64)
-    _warp(base, np.asarray(grid.origin_m, np.float64), np.asarray(grid.spacing_m, np.float64), inv, float(wavenumber_rad_m), out)
+    _warp(coef.astype(np.complex64), np.asarray(grid.origin_m, np.float64), np.asarray(grid.spacing_m, np.float64), inv, float(wavenumber_rad_m), out)
     return out
 
 
+@nb.njit(inline="always")
+def _mirror(i, n):
+    """Index i reflected into 0..n-1 about the edge samples (scipy's "mirror")."""
+    if i < 0:
+        return -i
+    if i > n - 1:
+        return 2 * (n - 1) - i
+    return i
+
+
+@nb.njit(inline="always")
+def _bspline3(f, w):
+    """Cubic B-spline weights of the taps at -1, 0, 1, 2 for a fraction f in [0, 1)."""
+    g = 1.0 - f
+    w[0] = g * g * g / 6.0
+    w[1] = (3.0 * f * f * f - 6.0 * f * f + 4.0) / 6.0
+    w[2] = (-3.0 * f * f * f + 3.0 * f * f + 3.0 * f + 1.0) / 6.0
+    w[3] = f * f * f / 6.0
+
+
 @nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)
-def _warp(base, origin, spacing, inv, wavenumber, out):
-    nx, ny, nz = base.shape
+def _warp(coef, origin, spacing, inv, wavenumber, out):
+    nx, ny, nz = coef.shape
     for ix in nb.prange(nx):
+        wu, ww, wt = np.empty(4), np.empty(4), np.empty(4)
         x = origin[0] + ix * spacing[0]
         for iy in range(ny):
             y = origin[1] + iy * spacing[1]
@@ -570,13 +596,16 @@ def _warp(base, origin, spacing, inv, wavenumber, out):
                 if i < 0 or j < 0 or k < 0 or i >= nx - 1 or j >= ny - 1 or k >= nz - 1:
                     out[ix, iy, iz] = 0
                     continue
-                fu, fw, ft = u - i, w - j, t - k
+                _bspline3(u - i, wu)
+                _bspline3(w - j, ww)
+                _bspline3(t - k, wt)
                 acc = 0j
-                for di in range(2):
-                    a = fu if di else 1.0 - fu
-                    for dj in range(2):
-                        b = a * (fw if dj else 1.0 - fw)
-                        for dk in range(2):
-                            acc += b * (ft if dk else 1.0 - ft) * base[i + di, j + dj, k + dk]
+                for di in range(4):
+                    ii = _mirror(i + di - 1, nx)
+                    for dj in range(4):
+                        jj = _mirror(j + dj - 1, ny)
+                        b = wu[di] * ww[dj]
+                        for dk in range(4):
+                            acc += b * wt[dk] * coef[ii, jj, _mirror(k + dk - 1, nz)]
                 phase = wavenumber * pz
                 out[ix, iy, iz] = acc * complex(np.cos(phase), np.sin(phase))

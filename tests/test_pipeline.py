@@ -81,12 +81,13 @@ def test_warp_moves_a_point_to_where_the_motion_puts_it(pose):
     warped = warp_to_reference(psf_volume(grid, probe_point, k2), grid, pose, k2)
     expected = psf_volume(grid, ref_point, k2)
     if np.allclose(pose[:3, :3], np.eye(3)):
-        # trilinear interpolation of the envelope errs by about sum (h / sigma)^2 / 8 = 6 %
-        assert np.abs(warped - expected).max() < 0.08
+        # the cubic B-spline through the baseband: 0.1 % (trilinear weights erred by about
+        # sum (h / sigma)^2 / 8 = 6 % here)
+        assert np.abs(warped - expected).max() < 0.005
     x, y, z = np.meshgrid(*grid.axes(), indexing="ij")
     w = np.abs(warped) ** 4
     centroid = np.array([np.sum(w * a) / w.sum() for a in (x, y, z)])
-    assert np.linalg.norm(centroid - ref_point) < 5e-6
+    assert np.linalg.norm(centroid - ref_point) < 1e-6  # trilinear: up to 5 um
     # the carrier's phase at the peak is the point's own (it was demodulated, interpolated, remodulated)
     peak = np.unravel_index(np.argmax(np.abs(warped)), grid.shape)
     assert abs(np.angle(warped[peak] * np.conj(expected[peak]))) < 0.15

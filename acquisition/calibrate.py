@@ -16,6 +16,7 @@ rest.
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def calibration_toml(fit: Fit, command: str) -> str:
             f"axial_scale = {c.axial_scale:.6f}",
             f"lateral_scale = {c.lateral_scale:.6f}",
             f"echo_delay_s = {c.echo_delay_s:.4e}  # the agent's, given: a phantom of linear scatterers does not show it",
-            f'source = "{c.source}"',
+            f"source = {json.dumps(c.source)}",  # a JSON string is a TOML basic string
             "",
         ]
     )

@@ -246,6 +246,8 @@ def cmd_process(args) -> int:
 
     if not (args.session or args.config):
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
+    if args.calibration:
+        raise UsageError("process --calibration: offline only (with --from); a live session's calibration is its config's [calibration]")
     cfg = load_config(args.config) if args.config else None
     run = args.run_id
     lower_node(args.nice)

@@ -73,3 +73,5 @@ def test_calibrate_says_what_is_wrong_with_its_input(tmp_path, env):
     p = ulaop("calibrate", str(rec), "--out", str(tmp_path / "cal.toml"), "--targets", str(targets), env=env)
     assert p.wait(timeout=60) != 0 and "points_m" in p.stderr and "[1, 2]" in p.stderr
     assert not (tmp_path / "cal.toml").exists()
+    p = ulaop("process", "--session", "s", "--calibration", str(tmp_path / "cal.toml"), env=env)
+    assert p.wait(timeout=60) == 2 and "offline only" in p.stderr

@@ -431,18 +431,22 @@ def load_config(path: str | Path) -> SessionConfig:
 SHIPPED_CALIBRATION = "calibration/default.toml"  # under acquisition/configs: made by `ulaop calibrate` (docs/results.md)
 
 
-def load_calibration(path: str | Path) -> Calibration:
-    """A calibration file (``ulaop calibrate``'s output): its ``[calibration]`` table."""
+def _toml_file(path: str | Path) -> _Table:
+    """A TOML file's root table; an unreadable file or bad TOML is a ConfigError naming it."""
     source = str(path)
     try:
-        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        return _Table(tomllib.loads(Path(path).read_text(encoding="utf-8")), "", source)
     except OSError as exc:
         raise ConfigError("file", f"cannot read ({exc.strerror})", source) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
-    root = _Table(raw, "", source)
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """A calibration file (``ulaop calibrate``'s output): its ``[calibration]`` table."""
+    root = _toml_file(path)
     root.finish(allowed_extra=("calibration",))
-    return _settings(root.table("calibration"), Calibration, defaults={"source": ""})
+    return _settings(root.table("calibration"), Calibration)
 
 
 @functools.cache
@@ -660,14 +664,7 @@ def _network(t: _Table) -> NetworkSettings:
 
 def load_network(path: str | Path) -> NetworkSettings:
     """The [network] table of a TOML file (a session config or a host's network file)."""
-    source = str(path)
-    try:
-        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError("file", f"cannot read ({exc.strerror})", source) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("toml", f"not valid TOML ({exc})", source) from None
-    return _network(_Table(raw, "", source).table("network"))
+    return _network(_toml_file(path).table("network"))
 
 
 def _element_problem(elements: tuple[int, ...], count: int, grid) -> str | None:

@@ -68,6 +68,15 @@ class EnsembleMember:
     ffd: motion.FfdResult | None
 
 
+def ensemble_valid(block: list[EnsembleMember]) -> np.ndarray:
+    """bool [nx, ny, nz]: the voxels with data in every member (motion compensation
+    fills zeros where a volume's field does not reach)."""
+    valid = np.ones(block[0].iq.shape, bool)
+    for m in block:
+        valid &= m.iq != 0
+    return valid
+
+
 class Pipeline:
     """Feed volumes with :meth:`volume`; localizations come out per ensemble."""
 
@@ -122,16 +131,24 @@ class Pipeline:
         return len(self._ensemble) >= self.cfg.processing.svd_ensemble
 
     def filter_ensemble(self) -> tuple[list[EnsembleMember], np.ndarray | None, dict]:
-        """Take the ensemble gathered so far and clutter-filter it: (its members, the
-        filtered IQ complex64 [volumes, nx, ny, nz] or None, filter info); an ensemble
-        shorter than MIN_ENSEMBLE is dropped unfiltered."""
+        """Take the ensemble gathered so far and clutter-filter it (:meth:`filter_block`)."""
         block, self._ensemble = self._ensemble, []
+        return self.filter_block(block)
+
+    def filter_block(self, block: list[EnsembleMember]) -> tuple[list[EnsembleMember], np.ndarray | None, dict]:
+        """Clutter-filter an ensemble: (its members, the filtered IQ complex64 [volumes,
+        nx, ny, nz] or None, filter info); one shorter than MIN_ENSEMBLE is dropped
+        unfiltered."""
         if len(block) < MIN_ENSEMBLE:
             return block, None, {"dropped_volumes": len(block)}
         p = self.cfg.processing
         stack = np.stack([m.iq for m in block])
         if p.clutter == Clutter.ROBUST:
-            return block, clutter.robust_clutter_filter(stack), {"clutter": "robust"}
+            # twice: the second time without the samples around the bubbles the first found
+            first, valid, lam = clutter.robust_clutter_filter(stack), ensemble_valid(block), self.cfg.sequence.wavelength_m
+            found = [self.find_bubbles(v, valid=valid)[:, :3] for v in first]
+            exclude = clutter.near_points(self.grid, found, clutter.EXCLUSION_LATERAL_WAVELENGTHS * lam, clutter.EXCLUSION_AXIAL_WAVELENGTHS * lam)
+            return block, clutter.robust_clutter_filter(stack, exclude=exclude), {"clutter": "robust", "excluded": round(float(exclude.mean()), 4)}
         f = clutter.svd_clutter_filter(stack, *(p.svd_cutoff or (None, None)))
         return block, f.ensemble, {"clutter": "svd", "svd_low": f.low, "svd_high": f.high}
 
@@ -154,10 +171,7 @@ class Pipeline:
         block, filtered_volumes, info = self.filter_ensemble()
         if filtered_volumes is None:
             return [], info
-        # motion compensation fills zeros where a volume's field does not reach
-        valid = np.ones(self.grid.shape, bool)
-        for m in block:
-            valid &= m.iq != 0
+        valid = ensemble_valid(block)
         out = []
         for r, vol in zip(block, filtered_volumes):
             found = self.find_bubbles(vol, valid=valid)

@@ -15,13 +15,21 @@ squared spectrum spans 1e8-1e12, beyond float32's 7 digits.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg.blas import zherk
 
+if TYPE_CHECKING:
+    from processing.beamform import VolumeGrid
+
 ROBUST_K = 3.0  # samples within k sigma of the tissue value belong to it
 ROBUST_ITERATIONS = 2
 ROBUST_CANDIDATES = 5  # smallest-magnitude samples tried as the tissue value
+MIN_TISSUE_SAMPLES = 8  # a voxel's samples left after the exclusion, below which all of them are used
+# semi-axes, in wavelengths, of the samples around a found bubble kept out of the tissue
+# value: its PSF down to where what is left no longer moves it (docs/results.md)
+EXCLUSION_LATERAL_WAVELENGTHS, EXCLUSION_AXIAL_WAVELENGTHS = 2.5, 1.5
 GRAM_BLOCK_VOXELS = 16384  # voxels converted to complex128 at a time (n_t x 16384 x 16 B = 26 MB at n_t = 100)
 
 
@@ -107,7 +115,7 @@ def svd_clutter_filter(ensemble: np.ndarray, low: int | None = None, high: int |
     return ClutterFiltered(filtered.reshape(ensemble.shape), s, low, high)
 
 
-def robust_clutter_filter(ensemble: np.ndarray, k: float = ROBUST_K, iterations: int = ROBUST_ITERATIONS) -> np.ndarray:
+def robust_clutter_filter(ensemble: np.ndarray, k: float = ROBUST_K, iterations: int = ROBUST_ITERATIONS, exclude: np.ndarray | None = None) -> np.ndarray:
     """Subtract each voxel's still-tissue value, estimated robustly: for slow flow.
 
     Tissue that is still across the ensemble (a fixed probe, or volumes resampled on the
@@ -126,24 +134,63 @@ def robust_clutter_filter(ensemble: np.ndarray, k: float = ROBUST_K, iterations:
     ensemble's residual scale about the median, read as a Rayleigh median (the
     residuals are noise and motion-compensation jitter nearly everywhere).
 
+    ``exclude`` (bool, the ensemble's shape) marks samples that must not inform the
+    tissue value: those near the bubbles a first pass found (:func:`near_points`). A
+    bubble's side lobes and tails stay within ``k`` sigma of the tissue over much of its
+    passage, so without it they join the cluster and leave a ghost of the bubble that
+    pulls its later images off centre. A voxel left with fewer than MIN_TISSUE_SAMPLES
+    samples is estimated from all of them.
+
     ensemble : complex [n_t, nx, ny, nz]. Returns complex64 of the same shape.
     """
     x = np.asarray(ensemble)
     if x.ndim != 4 or not np.iscomplexobj(x):
         raise ValueError(f"ensemble: expected complex [n_t, nx, ny, nz], got {x.dtype} {x.shape}")
+    if exclude is not None and np.shape(exclude) != x.shape:
+        raise ValueError(f"exclude: shape {np.shape(exclude)} is not the ensemble's {x.shape}")
     n_t = x.shape[0]
     flat = x.reshape(n_t, -1).astype(np.complex64, copy=False)
-    median = (np.median(flat.real, axis=0) + 1j * np.median(flat.imag, axis=0)).astype(np.complex64)
-    reach = k * float(np.median(np.abs(flat - median))) / np.sqrt(np.log(2.0))
+    if exclude is None:
+        kept = None
+        median = (np.median(flat.real, axis=0) + 1j * np.median(flat.imag, axis=0)).astype(np.complex64)
+        reach = k * float(np.median(np.abs(flat - median))) / np.sqrt(np.log(2.0))
+    else:
+        kept = ~np.asarray(exclude, bool).reshape(n_t, -1)
+        kept[:, kept.sum(axis=0) < min(MIN_TISSUE_SAMPLES, n_t)] = True
+        median = (np.nanmedian(np.where(kept, flat.real, np.nan), axis=0) + 1j * np.nanmedian(np.where(kept, flat.imag, np.nan), axis=0)).astype(np.complex64)
+        reach = k * float(np.median(np.abs(flat - median)[kept])) / np.sqrt(np.log(2.0))
+
+    def within(value):
+        near = np.abs(flat - value) < reach
+        return near if kept is None else near & kept
+
     columns = np.arange(flat.shape[1])
-    background, best = median, np.count_nonzero(np.abs(flat - median) < reach, axis=0)
-    for row in np.argpartition(np.abs(flat), min(ROBUST_CANDIDATES, n_t) - 1, axis=0)[:ROBUST_CANDIDATES]:
+    background, best = median, np.count_nonzero(within(median), axis=0)
+    magnitude = np.abs(flat) if kept is None else np.where(kept, np.abs(flat), np.inf)
+    for row in np.argpartition(magnitude, min(ROBUST_CANDIDATES, n_t) - 1, axis=0)[:ROBUST_CANDIDATES]:
         candidate = flat[row, columns]
-        support = np.count_nonzero(np.abs(flat - candidate) < reach, axis=0)
+        support = np.count_nonzero(within(candidate), axis=0)
         better = support > best
         background, best = np.where(better, candidate, background), np.where(better, support, best)
     for _ in range(iterations):
-        near = np.abs(flat - background) < reach
+        near = within(background)
         count = near.sum(axis=0)
         background = np.where(count > 0, np.where(near, flat, 0).sum(axis=0) / np.maximum(count, 1), background)
     return (flat - background[None]).reshape(x.shape).astype(np.complex64)
+
+
+def near_points(grid: VolumeGrid, points_m: list[np.ndarray], lateral_m: float, axial_m: float) -> np.ndarray:
+    """bool [n_t, nx, ny, nz]: the voxels of volume t within the ellipsoid (semi-axes
+    ``lateral_m`` in x and y, ``axial_m`` in z) around any of its points ``points_m[t]``
+    [N_t, 3] (m, on ``grid``'s frame)."""
+    axes = grid.axes()
+    out = np.zeros((len(points_m), *grid.shape), bool)
+    radii = np.array([lateral_m, lateral_m, axial_m])
+    for t, points in enumerate(points_m):
+        for p in np.asarray(points, np.float64).reshape(-1, 3):
+            box = [np.flatnonzero(np.abs(a - c) < r) for a, c, r in zip(axes, p, radii)]
+            if any(b.size == 0 for b in box):
+                continue
+            d2 = [((a[b] - c) / r) ** 2 for a, b, c, r in zip(axes, box, p, radii)]
+            out[t][np.ix_(*box)] |= (d2[0][:, None, None] + d2[1][None, :, None] + d2[2][None, None, :]) < 1.0
+    return out

@@ -137,3 +137,49 @@ def test_robust_filter_keeps_a_lingering_bubble_that_the_svd_ghosts():
     assert np.abs(peak - track[k]).max() <= 1.0
     with pytest.raises(ValueError, match="ensemble:"):
         robust_clutter_filter(np.zeros(SHAPE, np.complex64))
+
+
+def test_samples_near_found_bubbles_do_not_inform_the_tissue_value():
+    """A bright point that sits still for 40 of 64 frames, then moves off a voxel a frame:
+    where it sat, tissue plus point is the tighter and larger cluster, so the still-tissue
+    estimate takes the point for tissue and removes it from those frames. With the samples
+    within 4 sigma of its (known) positions excluded, the tissue value comes from the
+    frames without it, and the point is kept whole in every frame."""
+    from processing.beamform import VolumeGrid
+    from processing.clutter import near_points, robust_clutter_filter
+
+    rng = np.random.default_rng(7)
+    n_t = 64
+    tissue = complex_normal(rng, SHAPE, 100.0)
+    track = np.array([[8.2 + 1.0 * max(t - 40, 0), 12.3, 40.4] for t in range(n_t)])
+    bubble = np.stack([point_volume(c) * (1000.0 / BUBBLE_PEAK) for c in track])
+    x = tissue[None] + bubble + complex_normal(rng, (n_t, *SHAPE), NOISE_RMS)
+    grid = VolumeGrid((0.0, 0.0, 0.01), (1e-4, 1e-4, 1e-4), SHAPE)  # voxel i at i * 0.1 mm (+ 10 mm in z)
+    positions = [(c * 1e-4 + [0.0, 0.0, 0.01])[None] for c in track]
+    exclude = near_points(grid, positions, 4 * 1.5e-4, 4 * 3.0e-4)  # 4 sigma of the PSF
+
+    one_pass = np.abs(robust_clutter_filter(x) - bubble).max() / 1000.0
+    masked = np.abs(robust_clutter_filter(x, exclude=exclude) - bubble).max() / 1000.0
+    assert one_pass > 0.9  # the point gone where it sat
+    assert masked < 0.03
+    # a voxel with too few samples left is estimated from all of them
+    everything = np.ones(x.shape, bool)
+    np.testing.assert_array_equal(robust_clutter_filter(x, exclude=everything), robust_clutter_filter(x))
+    with pytest.raises(ValueError, match="exclude: shape"):
+        robust_clutter_filter(x, exclude=exclude[:, :4])
+
+
+def test_near_points_marks_the_voxels_inside_each_volumes_ellipsoids():
+    from processing.beamform import VolumeGrid
+    from processing.clutter import near_points
+
+    grid = VolumeGrid((-1e-3, -0.5e-3, 0.01), (1.5e-4, 1.5e-4, 1e-4), (14, 8, 30))
+    points = [np.array([[0.0, 0.0, 0.0112], [-0.9e-3, 0.3e-3, 0.0128]]), np.zeros((0, 3)), np.array([[5e-3, 0.0, 0.012]])]
+    got = near_points(grid, points, 4e-4, 2.5e-4)
+    x, y, z = np.meshgrid(*grid.axes(), indexing="ij")
+    for t, pts in enumerate(points):
+        want = np.zeros(grid.shape, bool)
+        for p in pts:
+            want |= ((x - p[0]) ** 2 + (y - p[1]) ** 2) / 4e-4**2 + (z - p[2]) ** 2 / 2.5e-4**2 < 1.0
+        np.testing.assert_array_equal(got[t], want)
+    assert got[0].sum() > 50 and not got[1].any() and not got[2].any()  # the last point lies outside the grid

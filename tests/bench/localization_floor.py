@@ -3,9 +3,9 @@
     python tests/bench/localization_floor.py [--snr-db DB] [--volumes N] [--out out/floor]
 
 Renders (cached) the shipped paper session with the probe still, runs the pipeline's
-beamforming and clutter filter over it (the filtered stack is kept in ``--out`` for the
-next run), localizes every filtered volume and pairs each localization one-to-one with a
-true bubble of its volume within lambda/2 (as ``ulaop report`` does). Prints, per vessel
+beamforming (the volumes are kept in ``--out`` for the next run) and clutter filter over
+it, localizes every filtered volume and pairs each localization one-to-one with a true
+bubble of its volume within lambda/2 (as ``ulaop report`` does). Prints, per vessel
 and for the S vessel's straight runs and its jog (true |x| < 0.5 mm), against depth and
 against the bubble's SNR (its amplitude over the volume's noise RMS): the error's bias
 (mean) and spread (standard deviation) per axis, and mean / p75 / max of its length.
@@ -25,8 +25,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from acquisition.config import parse_config  # noqa: E402
-from acquisition.pipeline import Pipeline  # noqa: E402
+from acquisition.config import MotionCorrection, parse_config  # noqa: E402
+from acquisition.pipeline import EnsembleMember, Pipeline  # noqa: E402
 from acquisition.report import pair  # noqa: E402
 from acquisition.simulation import render  # noqa: E402
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y  # noqa: E402
@@ -38,15 +38,20 @@ JOG_HALF_WIDTH_M = 0.5e-3  # the S vessel's jog: true |x| below this
 
 
 def filtered_stack(pipeline: Pipeline, rendered, volumes: int, cache: Path) -> np.ndarray:
-    """The clutter-filtered IQ of every volume, complex64 [volumes, nx, ny, nz]."""
+    """The clutter-filtered IQ of every volume, complex64 [volumes, nx, ny, nz]. The
+    beamformed volumes are kept in ``cache``, so a change to the filter or the localizer
+    costs seconds, not the beamforming."""
     if cache.exists():
-        return np.load(cache, mmap_mode="r")
+        beamformed = np.load(cache, mmap_mode="r")
+    else:
+        t = time.perf_counter()
+        beamformed = np.stack([pipeline.beamform({u: np.asarray(rf[k]) for u, rf in rendered.rf.items()}) for k in range(volumes)])
+        print(f"beamformed {volumes} volumes in {time.perf_counter() - t:.0f} s", flush=True)
+        np.save(cache, beamformed)
     t = time.perf_counter()
-    for k in range(volumes):
-        pipeline.volume(k, {u: np.asarray(rf[k]) for u, rf in rendered.rf.items()})
-    _, stack, info = pipeline.filter_ensemble()
-    print(f"beamformed and filtered {volumes} volumes in {time.perf_counter() - t:.0f} s ({info})", flush=True)
-    np.save(cache, stack)
+    block = [EnsembleMember(k, np.asarray(iq), np.eye(4), MotionCorrection.NONE, None) for k, iq in enumerate(beamformed)]
+    _, stack, info = pipeline.filter_block(block)
+    print(f"filtered in {time.perf_counter() - t:.0f} s ({info})", flush=True)
     return stack
 
 
@@ -107,7 +112,7 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     rendered = render(cfg)
     pipeline = Pipeline(cfg)
-    stack = filtered_stack(pipeline, rendered, cfg.volumes, out / f"filtered-{rendered.path.name}-{cfg.volumes}.npy")
+    stack = filtered_stack(pipeline, rendered, cfg.volumes, out / f"beamformed-{rendered.path.name}-{cfg.volumes}.npy")
     r = paired_errors(pipeline, stack, rendered, cfg.sequence.wavelength_m / 2)
     report(r)
     return r

@@ -2,8 +2,8 @@
 
     python tests/bench/bench_clutter.py [--runs 3] [--out out/floor]
 
-On the no-motion paper session's 333 beamformed volumes that
-``tests/bench/localization_floor.py`` keeps in ``--out`` (run it first): one
+On the no-motion paper session's 333 beamformed volumes, as
+``tests/bench/localization_floor.py`` makes and keeps them in ``--out``: one
 ``robust_clutter_filter`` pass, then ``Pipeline.filter_block`` (a pass, the first pass's
 localization of every volume, the exclusion mask and the second pass). Prints the
 medians and their ratio.
@@ -22,10 +22,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from acquisition.config import MotionCorrection, parse_config  # noqa: E402
-from acquisition.pipeline import EnsembleMember, Pipeline  # noqa: E402
 from processing import clutter  # noqa: E402
-from tests.bench.paper_table import config_text  # noqa: E402
+from tests.bench.localization_floor import beamformed_stack, ensemble, session  # noqa: E402
 
 
 def main(argv=None) -> float:
@@ -33,12 +31,9 @@ def main(argv=None) -> float:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--out", default=str(REPO / "out" / "floor"))
     args = p.parse_args(argv)
-    cached = sorted(Path(args.out).glob("beamformed-*-333.npy"))
-    if not cached:
-        raise SystemExit(f"error: {args.out}: no beamformed volumes; run tests/bench/localization_floor.py first")
-    volumes = np.load(cached[0])
-    pipeline = Pipeline(parse_config(config_text("none", "none", "floor")))
-    block = [EnsembleMember(k, iq, np.eye(4), MotionCorrection.NONE, None) for k, iq in enumerate(volumes)]
+    pipeline, rendered = session()
+    volumes = np.asarray(beamformed_stack(pipeline, rendered, Path(args.out)))
+    block = ensemble(volumes)
     one, two = [], []
     for _ in range(args.runs):
         t = time.perf_counter()

@@ -37,22 +37,33 @@ from tests.bench.paper_table import config_text  # noqa: E402
 JOG_HALF_WIDTH_M = 0.5e-3  # the S vessel's jog: true |x| below this
 
 
-def filtered_stack(pipeline: Pipeline, rendered, volumes: int, cache: Path) -> np.ndarray:
-    """The clutter-filtered IQ of every volume, complex64 [volumes, nx, ny, nz]. The
-    beamformed volumes are kept in ``cache``, so a change to the filter or the localizer
-    costs seconds, not the beamforming."""
+def session(volumes: int = 333, snr_db: float | None = None) -> tuple[Pipeline, object]:
+    """The no-motion paper session's pipeline and its rendering (cached)."""
+    text = config_text("none", "none", "floor").replace("volumes = 333", f"volumes = {volumes}")
+    if snr_db is not None:
+        text = text.replace("snr_db = 40.0", f"snr_db = {snr_db}")
+    cfg = parse_config(text)
+    return Pipeline(cfg), render(cfg)
+
+
+def beamformed_stack(pipeline: Pipeline, rendered, out: Path) -> np.ndarray:
+    """The compounded IQ of every volume, complex64 [volumes, nx, ny, nz], kept in ``out``
+    so that a change to the filter or the localizer costs seconds, not the beamforming."""
+    volumes = pipeline.cfg.volumes
+    cache = out / f"beamformed-{rendered.path.name}-{volumes}.npy"
     if cache.exists():
-        beamformed = np.load(cache, mmap_mode="r")
-    else:
-        t = time.perf_counter()
-        beamformed = np.stack([pipeline.beamform({u: np.asarray(rf[k]) for u, rf in rendered.rf.items()}) for k in range(volumes)])
-        print(f"beamformed {volumes} volumes in {time.perf_counter() - t:.0f} s", flush=True)
-        np.save(cache, beamformed)
+        return np.load(cache, mmap_mode="r")
     t = time.perf_counter()
-    block = [EnsembleMember(k, np.asarray(iq), np.eye(4), MotionCorrection.NONE, None) for k, iq in enumerate(beamformed)]
-    _, stack, info = pipeline.filter_block(block)
-    print(f"filtered in {time.perf_counter() - t:.0f} s ({info})", flush=True)
-    return stack
+    beamformed = np.stack([pipeline.beamform({u: np.asarray(rf[k]) for u, rf in rendered.rf.items()}) for k in range(volumes)])
+    print(f"beamformed {volumes} volumes in {time.perf_counter() - t:.0f} s", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    np.save(cache, beamformed)
+    return beamformed
+
+
+def ensemble(beamformed: np.ndarray) -> list[EnsembleMember]:
+    """The volumes as the pipeline's ensemble of a still probe."""
+    return [EnsembleMember(k, np.asarray(iq), np.eye(4), MotionCorrection.NONE, None) for k, iq in enumerate(beamformed)]
 
 
 def paired_errors(pipeline: Pipeline, stack: np.ndarray, rendered, gate_m: float) -> dict[str, np.ndarray]:
@@ -104,16 +115,11 @@ def main(argv=None) -> dict:
     p.add_argument("--volumes", type=int, default=333)
     p.add_argument("--out", default=str(REPO / "out" / "floor"))
     args = p.parse_args(argv)
-    text = config_text("none", "none", "floor").replace("volumes = 333", f"volumes = {args.volumes}")
-    if args.snr_db is not None:
-        text = text.replace("snr_db = 40.0", f"snr_db = {args.snr_db}")
-    cfg = parse_config(text)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rendered = render(cfg)
-    pipeline = Pipeline(cfg)
-    stack = filtered_stack(pipeline, rendered, cfg.volumes, out / f"beamformed-{rendered.path.name}-{cfg.volumes}.npy")
-    r = paired_errors(pipeline, stack, rendered, cfg.sequence.wavelength_m / 2)
+    pipeline, rendered = session(args.volumes, args.snr_db)
+    t = time.perf_counter()
+    _, stack, info = pipeline.filter_block(ensemble(beamformed_stack(pipeline, rendered, Path(args.out))))
+    print(f"filtered in {time.perf_counter() - t:.0f} s ({info})", flush=True)
+    r = paired_errors(pipeline, stack, rendered, pipeline.cfg.sequence.wavelength_m / 2)
     report(r)
     return r
 

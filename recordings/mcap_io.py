@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -36,10 +35,10 @@ from mcap.writer import MCAP0_MAGIC
 from recordings import topics as topic_names
 from recordings.frame import FrameError, decode, peek_header
 from recordings.mcap_writer import McapWriter, check_writer_args
+from recordings.record_file import open_record_file
 
 MiB = 1024 * 1024
 
-_IOV_MAX = os.sysconf("SC_IOV_MAX")  # buffers per writev (1024 on Linux)
 _RECORD_PREFIX = struct.Struct("<BQ")  # every MCAP record starts with opcode u8, length u64
 _MAGIC_SIZE = len(MCAP0_MAGIC)
 
@@ -125,7 +124,7 @@ class FrameWriter:
         self.messages_written = 0
         # Checked before the file is opened, so a typo replaces no existing recording.
         check_writer_args(compression, chunk_size)
-        self._file = _RecordFile(self.path)
+        self._file = open_record_file(self.path)
         try:
             self._writer = McapWriter(self._file, compression, chunk_size)
             self._writer.start(profile="", library=f"ulaop-stream/{software_version}")
@@ -235,11 +234,12 @@ class FrameWriter:
         self._writer.add_metadata(topic_names.SESSION_METADATA, {"config": config_json, "software_version": self.software_version})
         self._session_written = True
 
-    def flush(self, sync: bool = False, background: bool = False) -> None:
-        """Write the chunk in progress now (and with ``sync``, to the disk itself).
+    def flush(self, sync: bool = False, background: bool = False) -> int | None:
+        """Write the chunk in progress to the file now (and with ``sync``, to the disk itself).
 
-        What a killed writer loses is the chunk in progress; what a power cut loses is
-        also what the operating system has not written back. A recorder calls this with
+        What a killed writer loses is what it wrote since its last flush (the chunk in
+        progress, and the file's staged bytes: :mod:`recordings.record_file`); what a
+        power cut loses is also what the operating system has not written back. A recorder calls this with
         ``sync`` every ``recording.flush_interval_s``, which bounds both. Each flush ends a
         chunk, so calling it per frame would cost compression and index size.
 
@@ -247,11 +247,27 @@ class FrameWriter:
         writing (a sync of a second of paper data takes a good part of a second, and a
         recorder that waited for it would not be writing meanwhile); an error of that
         sync is raised by a later write, flush or close.
+
+        Returns, with ``sync``, the sync's number: it is done once :attr:`synced` has
+        reached it.
         """
         self._check_open()
         self._writer.flush()
         if sync:
-            self._file.sync(wait=not background)
+            return self._file.sync(wait=not background)
+        self._file.flush()
+        return None
+
+    @property
+    def synced(self) -> int:
+        """The number of the last sync done (see :meth:`flush`)."""
+        return self._file.synced
+
+    def check(self) -> None:
+        """Raise the write or sync error that the file's own thread met since the last
+        call, if any: with no call of the writer meanwhile it would wait for the next."""
+        self._check_open()
+        self._file.check()
 
     def close(self) -> None:
         """Write the last chunk, the per-topic tally (``ulaop.topics``), the summary and
@@ -270,97 +286,6 @@ class FrameWriter:
         finally:
             self._size_at_close = self._file.tell()
             self._file.close()
-
-
-class _RecordFile:
-    """The recording's file, written so that it always ends on a whole MCAP record.
-
-    The writer hands over whole records (a chunk and its message indexes, the summary)
-    in one ``write`` or ``writev``; one that fails part-way (disk full, file-size limit,
-    I/O error) is cut back to where it began before the error goes on, so the bytes on
-    disk stay a sequence of complete records. Unbuffered: the writer's records are large
-    already, and ``writev`` hands a chunk's buffers to the kernel without joining them.
-    """
-
-    def __init__(self, path: Path):
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
-        self._position = 0
-        self._syncer: threading.Thread | None = None  # started by the first background sync
-        self._sync_wanted = threading.Event()
-        self._sync_error: OSError | None = None
-        self._closing = False
-
-    def write(self, data) -> int:
-        return self.writev([data])
-
-    def writev(self, buffers) -> int:
-        self._raise_sync_error()
-        views = [v for v in (memoryview(b).cast("B") for b in buffers) if len(v)]
-        done, i = 0, 0
-        try:
-            while i < len(views):
-                n = os.writev(self._fd, views[i : i + _IOV_MAX])
-                done += n
-                while i < len(views) and n >= len(views[i]):  # the buffers written whole
-                    n -= len(views[i])
-                    i += 1
-                if n:
-                    views[i] = views[i][n:]
-        except OSError:
-            try:
-                os.ftruncate(self._fd, self._position)
-                os.lseek(self._fd, self._position, os.SEEK_SET)
-            except OSError:
-                pass  # the original error is the one to report
-            raise
-        self._position += done
-        return done
-
-    def tell(self) -> int:
-        return self._position
-
-    def flush(self) -> None:
-        pass  # unbuffered: every write is with the operating system already
-
-    def sync(self, wait: bool = True) -> None:
-        """Everything written so far to the disk; with ``wait=False`` by the background
-        thread (one sync at a time: requests made during a sync are served by the next)."""
-        self._raise_sync_error()
-        if wait:
-            _datasync(self._fd)
-            return
-        if self._syncer is None:
-            self._syncer = threading.Thread(target=self._sync_loop, name="recording-sync", daemon=True)
-            self._syncer.start()
-        self._sync_wanted.set()
-
-    def _sync_loop(self) -> None:
-        while True:
-            self._sync_wanted.wait()
-            if self._closing:
-                return
-            self._sync_wanted.clear()
-            try:
-                _datasync(self._fd)
-            except OSError as exc:  # raised by the writer's next call
-                self._sync_error = exc
-                return
-
-    def _raise_sync_error(self) -> None:
-        exc, self._sync_error = self._sync_error, None
-        if exc is not None:
-            raise exc
-
-    def close(self) -> None:
-        if self._syncer is not None:
-            self._closing = True
-            self._sync_wanted.set()
-            self._syncer.join()
-        os.close(self._fd)
-
-
-def _datasync(fd: int) -> None:
-    os.fdatasync(fd) if hasattr(os, "fdatasync") else os.fsync(fd)
 
 
 # -- reading ---------------------------------------------------------------------------
@@ -924,7 +849,7 @@ def repair(src, dst, compression: str = "lz4", chunk_size: int = 4 * MiB) -> int
     with _open(src) as f:
         header = _read_start(src, f)
         try:
-            out = _RecordFile(partial)
+            out = open_record_file(partial)
             try:
                 writer = McapWriter(out, compression, chunk_size)
                 writer.start(profile=header.profile, library=header.library)

@@ -18,7 +18,9 @@ What reaches the file, and what does not:
   counted per reason and reported (``bad_frame`` / ``view_error``, throttled).
 - A frame of another run (SPEC section 4, ``run``) is counted and ignored.
 - The chunk in progress is closed every ``flush_interval_s`` (and synced to the disk), so
-  a killed recorder or a power cut loses at most about that much.
+  a killed recorder or a power cut loses at most about that much. A frame counts as held
+  (``held_seq``, SPEC section 9.4) once that sync is done: its publisher leaves only when
+  the frame is on the disk, and a write error found by the sync still reaches it.
 - A write error (disk full, file-size limit, I/O error, read-only file system), or free
   space down to what closing the file needs, ends the recording: the file is closed (a
   valid indexed file where the space allows, else a cut file ending on its last complete
@@ -153,6 +155,7 @@ class Recorder:
         self._config_seqs: set[int] = set()
         self._next_seq: dict[tuple, int] = {}
         self._unflushed = 0  # messages since the last flush
+        self._syncing: deque[tuple[int, dict[str, int]]] = deque()  # (sync number, last seq per key it makes durable)
         self._flushed_at = time.monotonic()
         # Remote origin only: with a local subscriber on its own keys, the recorder's own
         # status put would wait in its own callback on its own full queue (deadlock).
@@ -266,7 +269,6 @@ class Recorder:
             self.node.counters.out_of_order += 1
             self.node.report("warning", "frames_out_of_order", key, f"{key}: seq {seq} after seq {expected - 1}")
         self._next_seq[stream] = max(expected, seq + 1)
-        self.node.counters.held_seq[key] = self._next_seq[stream] - 1  # publishers wait on it before they leave
         self.stats.last_seq[key] = self._next_seq[stream] - 1
         self.stats.frames[key] += 1
         self.stats.bytes += size
@@ -291,13 +293,17 @@ class Recorder:
         """After every frame and when idle: close the chunk when it is due, watch the disk,
         publish the status."""
         now = time.monotonic()
+        self.writer.check()  # a failed background write or sync ends the recording even when no frame comes
         if self._unflushed and now - self._flushed_at >= self.flush_interval_s:
-            self.writer.flush(sync=True, background=True)  # the writer goes on meanwhile
+            ticket = self.writer.flush(sync=True, background=True)  # the writer goes on meanwhile
+            self._syncing.append((ticket, dict(self.stats.last_seq)))
             log.debug("%s: chunk of %d messages flushed, queue %.1f MiB", self.node.name, self._unflushed, self._queue.bytes / 2**20)
             self._unflushed = 0
             self._flushed_at = now
         elif not self._unflushed:
             self._flushed_at = now
+        while self._syncing and self._syncing[0][0] <= self.writer.synced:
+            self.node.counters.held_seq.update(self._syncing.popleft()[1])  # on the disk: publishers may leave
         signal = self._disk.update(self.writer.bytes_written, now)
         if signal is DiskSignal.LOW:
             self.node.event("warning", "disk_low", self._disk.describe())
@@ -371,6 +377,7 @@ class Recorder:
             self._record_own()
             self._guarded(self.writer.close)
         if not self.failed.is_set():
+            self.node.counters.held_seq.update(self.stats.last_seq)
             self.node.state = "closed"
         self.node.on_own_event = None
         self.node.close()

@@ -169,6 +169,8 @@ class DirectRecordFile:
     """
 
     def __init__(self, path: Path):
+        if not hasattr(os, "O_DIRECT"):  # not Linux
+            raise OSError(errno.EINVAL, "no O_DIRECT on this system")
         flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
         self._fd = os.open(path, flags | os.O_DIRECT, 0o644)
         try:

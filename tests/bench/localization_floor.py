@@ -116,8 +116,9 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=str(REPO / "out" / "floor"))
     args = p.parse_args(argv)
     pipeline, rendered = session(args.volumes, args.snr_db)
-    t = time.perf_counter()
-    _, stack, info = pipeline.filter_block(ensemble(beamformed_stack(pipeline, rendered, Path(args.out))))
+    beamformed = beamformed_stack(pipeline, rendered, Path(args.out))
+    t = time.perf_counter()  # the filter alone: the beamforming prints its own time
+    _, stack, info = pipeline.filter_block(ensemble(beamformed))
     print(f"filtered in {time.perf_counter() - t:.0f} s ({info})", flush=True)
     r = paired_errors(pipeline, stack, rendered, pipeline.cfg.sequence.wavelength_m / 2)
     report(r)

@@ -303,7 +303,7 @@ class Recorder:
         elif not self._unflushed:
             self._flushed_at = now
         while self._syncing and self._syncing[0][0] <= self.writer.synced:
-            self.node.counters.held_seq.update(self._syncing.popleft()[1])  # on the disk: publishers may leave
+            self._hold(self._syncing.popleft()[1])
         signal = self._disk.update(self.writer.bytes_written, now)
         if signal is DiskSignal.LOW:
             self.node.event("warning", "disk_low", self._disk.describe())
@@ -311,6 +311,12 @@ class Recorder:
             self._end(f"the disk is nearly full ({self._disk.describe()})")
             return
         self._report()
+
+    def _hold(self, last_seq: dict[str, int]) -> None:
+        """These frames are on the disk: their publishers may leave (SPEC section 9.4)."""
+        held = self.node.counters.held_seq
+        for key, seq in last_seq.items():
+            held[key] = seq  # set, not Counter.update's sum
 
     def _end(self, reason: str) -> None:
         """Storage fault: stop taking frames, close what was written, fail loudly."""
@@ -377,7 +383,7 @@ class Recorder:
             self._record_own()
             self._guarded(self.writer.close)
         if not self.failed.is_set():
-            self.node.counters.held_seq.update(self.stats.last_seq)
+            self._hold(self.stats.last_seq)
             self.node.state = "closed"
         self.node.on_own_event = None
         self.node.close()

@@ -142,6 +142,23 @@ def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
     assert rec.node.counters.other_run == 1
 
 
+def test_the_recorder_holds_a_frame_once_it_is_synced_and_then_its_seq_exactly(zsession, tmp_path):
+    from tests.nodes import wait_until
+
+    rec = Recorder(zsession, S, tmp_path / "r.mcap", flush_interval_s=0.05)
+    key = topics.event(S)
+    held = lambda: rec.node.counters.held_seq[key]  # noqa: E731
+    for last in (4, 9, 14):  # three rounds, each synced before the next: held is set, not summed
+        for seq in range(last - 4, last + 1):
+            k, data = good_event(seq)
+            rec.take(k, time.time_ns(), data)
+        wait_until(lambda last=last: held() >= last, 10, f"seq {last} held")
+        assert held() == last and rec.writer.synced >= 1
+    rec.stop()
+    assert held() == 14
+    assert [frame.decode(m.data).header["seq"] for m in iter_frames(tmp_path / "r.mcap") if m.topic == key and frame.decode(m.data).header["node"] == "tester"] == list(range(15))
+
+
 def test_a_repeated_or_reordered_seq_is_recorded_counted_and_reported(zsession, tmp_path):
     # a publisher's seq only grows; a frame below it is a duplicate (e.g. a shared-memory
     # buffer a stalled consumer read after its publisher had reused it)

@@ -200,6 +200,9 @@ class ProcessingSettings:
     roi_y_m: tuple[float, float] | None = setting(None, check=_increasing)
     roi_z_m: tuple[float, float] | None = setting(None, check=lambda b: 0 < b[0] < b[1])
     voxel_m: tuple[float, float, float] = setting((1.5e-4, 1.5e-4, 1.0e-4), check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
+    # the motion estimate's grid over the same box (None: voxel_m); finer than voxel_m, the
+    # beamformed volume is spline-interpolated onto it (processing.motion.BasebandResampler)
+    motion_voxel_m: tuple[float, float, float] | None = setting(None, check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
     f_number: float = setting(1.0, check=lambda v: 0 < v <= 10)
     motion: MotionCorrection = MotionCorrection.AFFINE
     ffd_every: int = setting(10, check=lambda v: v >= 1)  # stage 2 on every n-th processed volume (the others reuse the last)
@@ -732,6 +735,8 @@ def validate(cfg: SessionConfig, source: str = "<config>") -> None:
         lo, hi = box[axis]
         if roi is not None and not (lo - 1e-9 <= roi[0] and roi[1] <= hi + 1e-9):
             fail(f"processing.roi_{axis}_m", f"[{roi[0]:g}, {roi[1]:g}] m leaves the imaged box [{lo:g}, {hi:g}] m of [receive]")
+    if proc.motion_voxel_m is not None and any(m > v * (1 + 1e-9) for m, v in zip(proc.motion_voxel_m, proc.voxel_m)):
+        fail("processing.motion_voxel_m", f"{list(proc.motion_voxel_m)} m is coarser than processing.voxel_m = {list(proc.voxel_m)} m on some axis (it interpolates the volume, finer or equal)")
     if proc.svd_cutoff is not None and proc.svd_cutoff[1] > proc.svd_ensemble:
         fail("processing.svd_cutoff", f"{list(proc.svd_cutoff)} reaches past processing.svd_ensemble = {proc.svd_ensemble}")
 
@@ -801,13 +806,13 @@ def derived_figures(cfg: SessionConfig) -> dict[str, float]:
     }
 
 
-def processing_box(cfg: SessionConfig) -> tuple[tuple[tuple[float, float], ...], tuple[int, int, int]]:
+def processing_box(cfg: SessionConfig, voxel_m: tuple[float, float, float] | None = None) -> tuple[tuple[tuple[float, float], ...], tuple[int, int, int]]:
     """The processing node's box: ((x0, x1), (y0, y1), (z0, z1)) in m, first and last voxel
     centres, and its shape in voxels. ``[processing]``'s roi, by default the imaged box of
-    ``[receive]``, at ``voxel_m``."""
+    ``[receive]``, at ``voxel_m`` (default: ``[processing]``'s)."""
     p, rx = cfg.processing, cfg.receive
     bounds = (p.roi_x_m or (-rx.half_width_m, rx.half_width_m), p.roi_y_m or (-rx.half_width_m, rx.half_width_m), p.roi_z_m or rx.depth_m)
-    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, p.voxel_m))
+    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, voxel_m or p.voxel_m))
     return bounds, shape
 
 

@@ -2,7 +2,8 @@
 offline reprocessing share.
 
 Per volume: both units' blocks into one compounded IQ volume on the processing box,
-its B-mode, the probe's motion (stage 1 rigid, optionally stage 2 B-spline on top).
+its B-mode, the probe's motion (stage 1 rigid, optionally stage 2 B-spline on top;
+on ``motion_grid``, where that is finer, from the volume's spline-interpolated baseband).
 With motion correction the IQ volume is then resampled on the reference frame
 (:func:`processing.motion.warp_to_reference`), so that tissue stays still across the
 ensemble and the clutter filter's first components hold it however the probe moves.
@@ -33,6 +34,12 @@ MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too
 def processing_grid(cfg: SessionConfig) -> VolumeGrid:
     """The box of ``[processing]`` (default: the imaged box of ``[receive]``) at ``voxel_m``."""
     bounds, shape = processing_box(cfg)
+    return VolumeGrid.spanning(*bounds, shape)
+
+
+def motion_grid(cfg: SessionConfig) -> VolumeGrid:
+    """The same box at ``motion_voxel_m`` (default: the processing grid itself)."""
+    bounds, shape = processing_box(cfg, cfg.processing.motion_voxel_m)
     return VolumeGrid.spanning(*bounds, shape)
 
 
@@ -99,10 +106,12 @@ class Pipeline:
         )
         self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None
+        self.motion_grid = motion_grid(cfg)
+        self.wavenumber_rad_m = 4.0 * np.pi * seq.center_frequency_hz / seq.sound_speed_m_s  # pulse and echo
+        self._for_motion = None if self.motion_grid == self.grid else motion.BasebandResampler(self.grid, self.motion_grid, self.wavenumber_rad_m)
         self._ensemble: list[EnsembleMember] = []
         self._ffd: motion.FfdResult | None = None
         self._processed = 0
-        self.wavenumber_rad_m = 4.0 * np.pi * seq.center_frequency_hz / seq.sound_speed_m_s  # pulse and echo
 
     def beamform(self, halves: dict[str, np.ndarray]) -> np.ndarray:
         return self.beamformer(assemble_block(self.cfg, halves, self.beamformer.staging))
@@ -115,10 +124,11 @@ class Pipeline:
         if p.motion == MotionCorrection.NONE:
             result, filter_input = VolumeResult(index, iq, bmode, np.eye(4), 1.0, MotionCorrection.NONE, None), iq
         else:
+            moving = bmode if self._for_motion is None else bmode_db(self._for_motion(iq))
             if self.tracker is None:
-                self.tracker = motion.MotionTracker(bmode, self.grid)
+                self.tracker = motion.MotionTracker(moving, self.motion_grid)
             refine = p.motion == MotionCorrection.TWO_STAGE and self._processed % p.ffd_every == 0
-            est = self.tracker.update(bmode, refine=refine)
+            est = self.tracker.update(moving, refine=refine)
             if est.ffd is not None:
                 self._ffd = est.ffd  # the volumes in between reuse the last deformation
             filter_input = motion.warp_to_reference(iq, self.grid, est.matrix, self.wavenumber_rad_m)

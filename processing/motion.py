@@ -37,7 +37,7 @@ import numpy as np
 import scipy.fft
 import scipy.linalg
 import scipy.sparse
-from scipy.ndimage import spline_filter
+from scipy.ndimage import map_coordinates, spline_filter
 
 from processing.beamform import VolumeGrid
 from processing.transforms import apply_pose, invert_pose, pose_matrix
@@ -527,6 +527,49 @@ def _bending_energy(shape, spacing_m) -> np.ndarray:
     terms = [along([second[d] if e == d else eye[e] for e in range(3)]) for d in range(3)]
     terms += [np.sqrt(2.0) * along([first[e] if e in (d0, d1) else eye[e] for e in range(3)]) for d0 in range(3) for d1 in range(d0 + 1, 3)]
     return sum(t.T @ t for t in terms)
+
+
+class BasebandResampler:
+    """A compounded IQ volume's baseband on a finer grid over the same box, for the motion
+    estimate.
+
+    Rigid registration reads the B-mode's gradients, and on a grid near the speckle's
+    axial Nyquist spacing (lambda / 2) they are coarse: on the paper session at 200 um
+    voxels the motion error grew from 9.6 to 12.0 um RMS, and the clutter filter's tissue
+    residual with it (docs/results.md). The baseband (the IQ with the carrier exp(j
+    wavenumber z) taken out, as :func:`warp_to_reference` does) is sampled well above its
+    band on such a grid, so the cubic B-spline through it gives the field on the fine grid
+    as beamforming there would: separable, one small dense matrix per axis, a few
+    milliseconds a volume against the seconds of beamforming the fine grid. The result's
+    envelope is the IQ's (the carrier is a phase).
+
+    ``to_grid`` must lie inside ``grid``'s box (its voxel centres within the first and
+    last of ``grid``'s).
+    """
+
+    def __init__(self, grid: VolumeGrid, to_grid: VolumeGrid, wavenumber_rad_m: float):
+        self.grid, self.to_grid = grid, to_grid
+        self._matrices = []
+        for d, (to_axis, n) in enumerate(zip(to_grid.axes(), grid.shape)):
+            u = (to_axis - grid.origin_m[d]) / grid.spacing_m[d]
+            if u.min() < -1e-6 or u.max() > n - 1 + 1e-6:
+                raise ValueError(f"to_grid: axis {'xyz'[d]} reaches beyond the grid's box")
+            # column j: the spline through the j-th unit sample, read at u (the operator is linear)
+            m = np.stack([map_coordinates(np.eye(n)[j], np.clip(u, 0, n - 1)[None], order=3, mode="mirror") for j in range(n)], axis=1)
+            self._matrices.append(m.astype(np.complex64))
+        self._demodulate = np.exp(-1j * wavenumber_rad_m * grid.axes()[2]).astype(np.complex64)
+
+    def __call__(self, iq: np.ndarray) -> np.ndarray:
+        """complex64 [to_grid.shape], the baseband of ``iq`` (complex [grid.shape]) there."""
+        v = np.asarray(iq)
+        if v.shape != tuple(self.grid.shape):
+            raise ValueError(f"iq: shape {v.shape} does not match the grid's {tuple(self.grid.shape)}")
+        mx, my, mz = self._matrices
+        v = (v * self._demodulate[None, None, :]).astype(np.complex64)
+        v = np.tensordot(v, mz, axes=([2], [1]))  # [nx, ny, fz]
+        v = np.tensordot(v, my, axes=([1], [1]))  # [nx, fz, fy]
+        v = np.tensordot(v, mx, axes=([0], [1]))  # [fz, fy, fx]
+        return np.ascontiguousarray(v.transpose(2, 1, 0))
 
 
 def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wavenumber_rad_m: float) -> np.ndarray:

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from scipy.special import spence
 
 from processing.beamform import VolumeGrid
-from processing.motion import FfdResult, MotionTracker, map_to_reference, register_ffd, register_rigid, rigid_template
+from processing.motion import BasebandResampler, FfdResult, MotionTracker, map_to_reference, register_ffd, register_rigid, rigid_template
 
 GRID = VolumeGrid.spanning((-3.75e-3, 3.75e-3), (-2.25e-3, 2.25e-3), (10.5e-3, 17.5e-3), (51, 31, 71))
 SIGMA_LATERAL_M, SIGMA_AXIAL_M = 0.25e-3, 0.12e-3
@@ -72,13 +72,14 @@ class SpeckleScene:
     """Scatterers fixed in the reference frame, filling the grid's box plus ``margin_m``
     (room for the motion and the PSF's tails)."""
 
-    def __init__(self, grid: VolumeGrid = GRID, seed: int = 0, margin_m: float = 1.5e-3):
+    def __init__(self, grid: VolumeGrid = GRID, seed: int = 0, margin_m: float = 1.5e-3, sigma_m: tuple[float, float] = (SIGMA_LATERAL_M, SIGMA_AXIAL_M)):
         self.grid = grid
+        self.sigma_m = sigma_m
         self.rng = np.random.default_rng(seed)
         axes = grid.axes()
         self.lo = np.array([a[0] for a in axes]) - margin_m
         self.hi = np.array([a[-1] for a in axes]) + margin_m
-        cell = (2.355 * SIGMA_LATERAL_M) ** 2 * 2.355 * SIGMA_AXIAL_M
+        cell = (2.355 * sigma_m[0]) ** 2 * 2.355 * sigma_m[1]
         self.positions = self._draw(int(SCATTERERS_PER_CELL * np.prod(self.hi - self.lo) / cell))
         self.amplitudes = self._amplitudes(len(self.positions))
 
@@ -91,6 +92,10 @@ class SpeckleScene:
     def envelope(self, matrix=None, decorrelation=0.0, deformation=None) -> np.ndarray:
         """Envelope [nx, ny, nz] seen by a probe at pose ``matrix`` (p_ref = M p); with
         ``deformation`` u (p [n, 3] -> [n, 3]), the truth is p_ref = M (p + u(p))."""
+        return np.abs(self.field(matrix, decorrelation, deformation))
+
+    def field(self, matrix=None, decorrelation=0.0, deformation=None) -> np.ndarray:
+        """The complex field (with its carrier) whose envelope :meth:`envelope` is."""
         pos, amp = self.positions.copy(), self.amplitudes.copy()
         replaced = self.rng.random(len(pos)) < 1.0 - np.sqrt(1.0 - decorrelation)
         pos[replaced] = self._draw(int(replaced.sum()))
@@ -102,8 +107,8 @@ class SpeckleScene:
             for _ in range(20):  # fixed point of p = target - u(p): u is smooth and small
                 pos = target - deformation(pos)
         re, im = np.zeros(self.grid.shape), np.zeros(self.grid.shape)
-        _psf_sum(pos, amp.real.copy(), amp.imag.copy(), np.array(self.grid.origin_m), np.array(self.grid.spacing_m), re, im, SIGMA_LATERAL_M, SIGMA_AXIAL_M, 2 * np.pi / CARRIER_PERIOD_M)
-        return np.hypot(re, im)
+        _psf_sum(pos, amp.real.copy(), amp.imag.copy(), np.array(self.grid.origin_m), np.array(self.grid.spacing_m), re, im, *self.sigma_m, 2 * np.pi / CARRIER_PERIOD_M)
+        return re + 1j * im
 
     def bmode(self, matrix=None, decorrelation=0.0, deformation=None) -> np.ndarray:
         """The B-mode in dB, as processing.beamform.bmode_db gives it."""
@@ -267,6 +272,42 @@ def test_ffd_recovers_a_smooth_deformation_better_than_rigid(scene):
     assert ffd_error < 0.5 * rigid_error
     assert ffd_error < 15e-6
     assert ffd.quality > rigid.quality
+
+
+def test_baseband_resampler_gives_the_field_a_finer_grid_samples():
+    """Speckle with the paper's PSF (sigma 0.4 mm laterally, 0.3 mm axially) sampled at
+    250 x 250 x 200 um, the paper config's processing grid, resampled onto GRID: the field
+    GRID's own voxel centres sample, carrier taken out, within 3 % RMS of the field."""
+    coarse = VolumeGrid.spanning((-3.75e-3, 3.75e-3), (-2.25e-3, 2.25e-3), (10.5e-3, 17.5e-3), (31, 19, 36))
+    wavenumber = 2 * np.pi / CARRIER_PERIOD_M
+    on_coarse, on_fine = (SpeckleScene(g, seed=3, sigma_m=(0.4e-3, 0.3e-3)) for g in (coarse, GRID))  # the same scatterers
+    got = BasebandResampler(coarse, GRID, wavenumber)(on_coarse.field().astype(np.complex64))
+    want = on_fine.field() * np.exp(-1j * wavenumber * GRID.axes()[2])
+    assert got.shape == GRID.shape and got.dtype == np.complex64
+    assert rms(np.abs(got - want)) < 0.03 * rms(np.abs(want))
+    with pytest.raises(ValueError, match="axis z"):
+        BasebandResampler(coarse, VolumeGrid.spanning((-3.75e-3, 3.75e-3), (-2.25e-3, 2.25e-3), (10.5e-3, 18e-3), (51, 31, 76)), wavenumber)
+
+
+def test_registration_on_the_resampled_baseband_is_as_good_as_on_the_fine_grid():
+    """The design of ``motion_voxel_m``: the same moving speckle sampled on the coarse grid,
+    registered on its baseband resampled onto GRID, recovers the known poses about as well
+    as when GRID samples it, and better than on the coarse grid itself."""
+    coarse = VolumeGrid.spanning((-3.75e-3, 3.75e-3), (-2.25e-3, 2.25e-3), (10.5e-3, 17.5e-3), (31, 19, 36))
+    wavenumber = 2 * np.pi / CARRIER_PERIOD_M
+    on_coarse, on_fine = (SpeckleScene(g, seed=5, sigma_m=(0.4e-3, 0.3e-3)) for g in (coarse, GRID))
+    to_fine = BasebandResampler(coarse, GRID, wavenumber)
+    db = lambda v: (20.0 * np.log10(np.abs(v) + 1e-12)).astype(np.float32)  # noqa: E731
+    templates = {"fine": rigid_template(db(on_fine.field()), GRID), "resampled": rigid_template(db(to_fine(on_coarse.field())), GRID), "coarse": rigid_template(db(on_coarse.field()), coarse)}
+    truths = [truth_pose((0.4, -0.3, 0.5), (60e-6, -45e-6, 35e-6)), truth_pose((-0.6, 0.2, 0.0), (-90e-6, 30e-6, -55e-6)), truth_pose((0.0, 0.5, -0.4), (25e-6, 80e-6, 70e-6))]
+    errors = {k: [] for k in templates}
+    for m in truths:
+        fields = {"fine": on_fine.field(m, 0.1), "coarse": on_coarse.field(m, 0.1)}  # the same draws: both scenes' generators in step
+        volumes = {"fine": (db(fields["fine"]), GRID), "resampled": (db(to_fine(fields["coarse"])), GRID), "coarse": (db(fields["coarse"]), coarse)}
+        for k, (v, g) in volumes.items():
+            errors[k].append(displacement_error(register_rigid(templates[k], v, g).matrix, m, GRID))
+    e = {k: rms(v) for k, v in errors.items()}
+    assert e["resampled"] < 1.2 * e["fine"] + 1e-6 and e["resampled"] < e["coarse"]
 
 
 def test_map_to_reference_hand_computed():

@@ -2,17 +2,23 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
+RUNTIME := $(VENV)/.runtime
 STAMP  := $(VENV)/.installed
 
 .PHONY: demo test bench stress clean gpu-wheels
 
-$(STAMP): pyproject.toml
+# What the demo needs, without byte-compiling every installed module up front (Python
+# compiles the few it imports): 20 s instead of 33 on 2 cores, from pip's cache.
+$(RUNTIME): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet --no-compile -e .
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
 	$(BIN)/pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME)
 	$(BIN)/ulaop demo --out out/demo
 
 # Two workers: the whole-session tests spend much of their time waiting on real-time

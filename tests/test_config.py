@@ -528,7 +528,8 @@ def test_explicit_elements_with_a_spiral_layout_are_a_contradiction(validate):
         ("roi_z_m = [10.5e-3, 17.5e-3]", "roi_z_m = [10.5e-3, 40e-3]", "processing.roi_z_m", ("leaves the imaged box", "0.035")),
         ("roi_x_m = [-3.75e-3, 3.75e-3]", "roi_x_m = [3.75e-3, -3.75e-3]", "processing.roi_x_m", ("out of range",)),
         ('motion = "affine"', 'motion = "rigid-ish"', "processing.motion", ("two-stage",)),
-        ("voxel_m = [1.5e-4, 1.5e-4, 1.0e-4]", "voxel_m = [1.5e-4, 1.0e-4]", "processing.voxel_m", ("expected 3 values",)),
+        ("voxel_m = [2.5e-4, 2.5e-4, 2.0e-4]", "voxel_m = [2.5e-4, 2.0e-4]", "processing.voxel_m", ("expected 3 values",)),
+        ("motion_voxel_m = [1.5e-4, 1.5e-4, 1.0e-4]", "motion_voxel_m = [1.5e-4, 3.0e-4, 1.0e-4]", "processing.motion_voxel_m", ("coarser than processing.voxel_m",)),
         ('motion = "affine"', 'motion = "affine"\nsvd_cutoff = [3, 2]', "processing.svd_cutoff", ("first kept",)),
         ("svd_ensemble = 333", "svd_ensemble = 32\nsvd_cutoff = [2, 40]", "processing.svd_cutoff", ("svd_ensemble = 32",)),
         ('motion = "affine"', 'motion = "affine"\nbackend = "opencl"', "processing.backend", ("cuda",)),
@@ -539,15 +540,19 @@ def test_bad_processing_settings_are_rejected_naming_the_key(validate, old, new,
 
 
 def test_processing_box_defaults_to_the_imaged_box_and_the_paper_box_holds_the_vessels():
-    from acquisition.pipeline import processing_grid
+    from acquisition.pipeline import motion_grid, processing_grid
 
     quick = parse_config(shipped("quick"))
     g = processing_grid(quick)
     axes = g.axes()
     assert (axes[0][0], axes[0][-1]) == pytest.approx((-4e-3, 4e-3)) and (axes[2][0], axes[2][-1]) == pytest.approx((0.012, 0.022))
     assert g.spacing_m == pytest.approx(quick.processing.voxel_m, rel=0.02)
-    paper = processing_grid(parse_config(shipped("paper")))
-    assert paper.shape == (51, 31, 71)
+    paper_cfg = parse_config(shipped("paper"))
+    paper = processing_grid(paper_cfg)
+    assert paper.shape == (31, 19, 36)
+    fine = motion_grid(paper_cfg)  # the motion estimate's grid: the same box, finer
+    assert fine.shape == (51, 31, 71) and fine.origin_m == pytest.approx(paper.origin_m)
+    assert [a[-1] for a in fine.axes()] == pytest.approx([a[-1] for a in paper.axes()])
     lo = np.array([a[0] for a in paper.axes()])
     hi = np.array([a[-1] for a in paper.axes()])
     # the vessels' extent (drivers/sim/scenes.py) plus the simulated probe motion's 0.4 mm

@@ -10,6 +10,9 @@ origin.
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 
 SQRT_8_LN2 = np.sqrt(8.0 * np.log(2.0))  # FWHM = SQRT_8_LN2 * sigma for a Gaussian
@@ -180,15 +183,22 @@ def transmit_field_factor(
 
     Returns float64 [n_points, n_tx].
     """
-    from scipy.special import erfc
+    pts = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+    n = np.ascontiguousarray(directions, dtype=np.float64)
+    out = np.empty((len(pts), len(n)))
+    _field_factor(pts, n, float(aperture_radius_m), float(wavelength), out)
+    return out
 
-    pts = np.asarray(points_m, dtype=np.float64)
-    n = np.asarray(directions, dtype=np.float64)
-    z = np.maximum(pts[:, 2:3], 0.0)
-    qx = pts[:, 0:1] - z * (n[None, :, 0] / n[None, :, 2])
-    qy = pts[:, 1:2] - z * (n[None, :, 1] / n[None, :, 2])
-    edge = 0.5 * np.sqrt(wavelength * np.maximum(z, 1e-6))
-    return 0.5 * erfc((np.hypot(qx, qy) - aperture_radius_m) / (np.sqrt(2.0) * edge))
+
+@nb.njit(parallel=True, cache=True)
+def _field_factor(pts, n, aperture_radius_m, wavelength, out):
+    for p in nb.prange(pts.shape[0]):
+        z = max(pts[p, 2], 0.0)
+        edge = 0.5 * math.sqrt(wavelength * max(z, 1e-6))
+        for i in range(n.shape[0]):
+            qx = pts[p, 0] - z * (n[i, 0] / n[i, 2])
+            qy = pts[p, 1] - z * (n[i, 1] / n[i, 2])
+            out[p, i] = 0.5 * math.erfc((math.hypot(qx, qy) - aperture_radius_m) / (math.sqrt(2.0) * edge))
 
 
 def receive_apodization(points_m: np.ndarray, element_pos_m: np.ndarray, f_number: float) -> np.ndarray:

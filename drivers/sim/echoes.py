@@ -187,10 +187,27 @@ def _taps(out, t0_s, fs, f, el_pos, pos, tx_delay, tx_coef, table, table_t0, ove
                         out[i, e, k] += coef * table[j0 + k * oversampling]
 
 
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def _transmit_kernel(pos, dirs, amplitudes, weights, inv_c, f, tx_delay, tx_coef):
+    for s in nb.prange(pos.shape[0]):
+        for i in range(dirs.shape[0]):
+            tau = (dirs[i, 0] * pos[s, 0] + dirs[i, 1] * pos[s, 1] + dirs[i, 2] * pos[s, 2]) * inv_c
+            tx_delay[s, i] = tau
+            cos_p, sin_p = cis_turns(f * tau)
+            a = amplitudes[s] * weights[s, i]
+            tx_coef[s, i] = complex(a * cos_p, -a * sin_p)
+
+
 def _transmit_terms(geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, tx_weights: np.ndarray):
-    tx_delay = acoustics.transmit_delays(geometry.directions, positions_m, geometry.sound_speed_m_s)
-    phase = np.exp(-2j * np.pi * geometry.carrier_hz * tx_delay)
-    tx_coef = (np.asarray(amplitudes, np.float64)[:, None] * tx_weights * phase).astype(np.complex64)
+    """Per scatterer and transmit: the wavefront's arrival ``n_i . r / c`` [s] (SPEC section 3,
+    ``acoustics.transmit_delays``) and ``A T_i exp(-j 2 pi f0 tau)`` (complex64), in parallel."""
+    n = len(positions_m)
+    tx_delay = np.empty((n, len(geometry.directions)))
+    tx_coef = np.empty((n, len(geometry.directions)), np.complex64)
+    _transmit_kernel(
+        np.ascontiguousarray(positions_m, np.float64), np.ascontiguousarray(geometry.directions, np.float64), np.ascontiguousarray(amplitudes, np.float64),
+        np.ascontiguousarray(tx_weights, np.float64), 1.0 / geometry.sound_speed_m_s, geometry.carrier_hz, tx_delay, tx_coef,
+    )  # fmt: skip
     return tx_delay, tx_coef
 
 
@@ -256,8 +273,18 @@ def add_waveform_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m
     )
 
 
+@nb.njit(parallel=True, cache=True)
+def _real_part(env, c_re, c_im, out):
+    for r in nb.prange(env.shape[0]):
+        for k in range(env.shape[1]):
+            out[r, k] = env[r, k].real * c_re[k] - env[r, k].imag * c_im[k]
+
+
 def envelope_to_rf(env: np.ndarray, geometry: EchoGeometry) -> np.ndarray:
     """RF float32 [..., n_samples]: ``Re{env(t) exp(j 2 pi f0 t)}`` at the receive samples."""
     t = geometry.t0_s + np.arange(geometry.n_samples) / geometry.fs_hz
     carrier = np.exp(2j * np.pi * geometry.carrier_hz * t)
-    return (env.real * carrier.real.astype(np.float32) - env.imag * carrier.imag.astype(np.float32)).astype(np.float32)
+    out = np.empty(env.shape, np.float32)
+    rows = np.ascontiguousarray(env).reshape(-1, env.shape[-1])
+    _real_part(rows, carrier.real.astype(np.float32), carrier.imag.astype(np.float32), out.reshape(rows.shape))
+    return out

@@ -8,9 +8,11 @@ cache (:mod:`drivers.sim.cache`) so that playback can keep 333 volumes/s.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba as nb
 import numpy as np
 
 from drivers.sim import bubble, echoes, motion, scenes
@@ -169,9 +171,27 @@ class SessionPhysics:
         """Channel data of one volume per unit: int16 [n_tx, 256, n_samples], channel c of
         unit u being grid element ``u.elements[c]``."""
         counts, noise_rms = self.scale
-        rf = self.render_float(volume) * np.float32(counts)
-        rng = np.random.default_rng([self.sim.seed, 2, volume])
-        rf += rng.standard_normal(rf.shape, dtype=np.float32) * np.float32(noise_rms)
-        np.clip(rf, -FULL_SCALE - 1, FULL_SCALE, out=rf)
-        data = np.rint(rf).astype(np.int16)
+        rf = self.render_float(volume)
+        data = np.empty(rf.shape, np.int16)
+        _quantize(rf.reshape(-1), np.float32(counts), self.channel_noise(volume, rf.shape).reshape(-1), np.float32(noise_rms), data.reshape(-1))
         return {u.name: np.ascontiguousarray(data[:, self.probe.array_indices(u.elements), :]) for u in self.units}
+
+    def channel_noise(self, volume: int, shape: tuple[int, ...]) -> np.ndarray:
+        """Unit-RMS white Gaussian noise, float32 ``shape``: its first and second halves
+        drawn from their own streams of the seed and volume, in two threads (numpy's
+        generator releases the GIL; one stream was the render's largest serial part)."""
+        noise = np.empty(shape, np.float32)
+        flat = noise.reshape(-1)
+        halves = ((flat[: flat.size // 2], 0), (flat[flat.size // 2 :], 1))
+        fill = lambda part: np.random.default_rng([self.sim.seed, 2, volume, part[1]]).standard_normal(out=part[0], dtype=np.float32)  # noqa: E731
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(fill, halves))
+        return noise
+
+
+@nb.njit(parallel=True, cache=True)
+def _quantize(rf, counts, noise, noise_rms, out):
+    """``out = rint(clip(rf counts + noise noise_rms))`` as int16, in float32 as numpy would."""
+    for k in nb.prange(rf.size):
+        v = rf[k] * counts + noise[k] * noise_rms
+        out[k] = np.int16(np.rint(min(max(v, np.float32(-FULL_SCALE - 1)), np.float32(FULL_SCALE))))

@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from acquisition import messages
@@ -23,6 +25,7 @@ from acquisition.progress import Progress
 from acquisition.recorded import recorded_config
 from acquisition.recorder_node import software_version
 from acquisition.sync import Synchronizer
+from processing.backends import ComputeBackend
 from processing.calibration import Calibration
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
@@ -49,7 +52,15 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
     counts = {"volumes": 0, "localizations": 0}
     log_time: dict[int, int] = {}
 
-    with FrameWriter(dst, compression=cfg.recording.compression, software_version=software_version()) as out, Progress("processing", cfg.volumes) as bar:
+    # The next volume is beamformed (numba, without the GIL) while this one's motion, results
+    # and the input's copy are done: on 2 cores that fills the core the serial work leaves
+    # idle. A GPU's beamformer stays in this thread (its context and staging buffer are).
+    beamformed: deque[tuple[int, Future]] = deque()
+    with (
+        FrameWriter(dst, compression=cfg.recording.compression, software_version=software_version()) as out,
+        Progress("processing", cfg.volumes) as bar,
+        ThreadPoolExecutor(1) if pipeline.backend == ComputeBackend.CPU else _InThisThread() as prefetch,
+    ):
 
         def put(key: str, kind: str, make, volume: int) -> None:
             data = make(common_header(kind, s, sequencer(key), time.time_ns()))
@@ -59,6 +70,15 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
             for volume, found, key, kind, encode in messages.loc_result_frames(s, locs):
                 put(key, kind, encode, volume)
                 counts["localizations"] += found
+
+        def finish(volume: int, iq: Future) -> None:
+            r = pipeline.add(volume, iq.result())
+            for key, kind, encode in messages.volume_result_frames(s, volume, r, pipeline.grid, cfg.sequence.n_tx, with_iq):
+                put(key, kind, encode, volume)
+            counts["volumes"] += 1
+            bar.update(counts["volumes"])
+            if pipeline.ready():
+                publish_locs(pipeline.localize()[0])
 
         out.set_session(json.dumps(cfg.to_dict()))
         for m in frame_messages(iter_frames(src)):
@@ -74,17 +94,33 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
                 counts[p.code] = counts.get(p.code, 0) + 1
             for volume, halves in done:
                 log_time[volume] = m.log_time_ns
-                r = pipeline.volume(volume, halves)
-                for key, kind, encode in messages.volume_result_frames(s, volume, r, pipeline.grid, cfg.sequence.n_tx, with_iq):
-                    put(key, kind, encode, volume)
-                counts["volumes"] += 1
-                bar.update(counts["volumes"])
-                if pipeline.ready():
-                    publish_locs(pipeline.localize()[0])
+                beamformed.append((volume, prefetch.submit(pipeline.beamform, halves)))
+                while len(beamformed) > 1:
+                    finish(*beamformed.popleft())
+        while beamformed:
+            finish(*beamformed.popleft())
         for p in sync.flush():
             counts[p.code] = counts.get(p.code, 0) + 1
         publish_locs(pipeline.localize()[0])
     return counts
+
+
+class _InThisThread:
+    """An executor that runs each call at once, in the caller's thread."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args) -> Future:
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args))
+        except Exception as exc:  # raised again by result(), where the thread's would be
+            f.set_exception(exc)
+        return f
 
 
 def _write(out: FrameWriter, topic: str, data: bytes, decoded: frame.Frame, log_time_ns: int, publish_time_ns: int) -> None:

@@ -118,7 +118,11 @@ class Pipeline:
 
     def volume(self, index: int, halves: dict[str, np.ndarray]) -> VolumeResult:
         """Beamform one volume and estimate its motion; it joins the current ensemble."""
-        iq = self.beamform(halves)
+        return self.add(index, self.beamform(halves))
+
+    def add(self, index: int, iq: np.ndarray) -> VolumeResult:
+        """A beamformed volume (:meth:`beamform`, complex64 on the grid): its motion is
+        estimated and it joins the current ensemble. Volumes must come in order."""
         bmode = bmode_db(iq)
         p = self.cfg.processing
         if p.motion == MotionCorrection.NONE:

@@ -19,7 +19,9 @@ import numpy as np
 
 from drivers.sim.simulator import SessionPhysics
 
-PHYSICS_VERSION = "3"  # bump when a change to the physics changes rendered data (3: depth-sorted scatterers, the pulse convolution on interleaved floats: 1 count in 0.02 % of samples)
+# Bump when a change to the physics changes rendered data. 3: depth-sorted scatterers, the
+# interleaved convolution, the transmit phase by cis_turns, the channel noise from two streams.
+PHYSICS_VERSION = "3"
 
 
 def cache_root(configured: str | None = None) -> Path:

@@ -265,6 +265,7 @@ def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env,
     out = tmp_path / "interrupted.mcap"
     p = ulaop("acquire", str(cfg_path), "--out", str(out), "--listen", free_endpoint(), env=env)
     wait_until(lambda: out.exists() and out.stat().st_size > 1_000_000, 120, f"{out} to grow past 1 MB", interval_s=0.1)
+    assert p.poll() is None, f"acquire ended (exit {p.poll()}) before {out} was seen past 1 MB: no Ctrl-C to send"
     p.send_signal(signal.SIGINT)  # what Ctrl-C at the terminal sends
     _, stderr = p.communicate(timeout=120)
     assert p.returncode == 130 and "interrupted" in stderr  # 128 + SIGINT, as a shell reports it

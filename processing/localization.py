@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from processing import acoustics
 from processing.beamform import VolumeGrid
 from processing.calibration import Calibration
+from processing.motion import carrier_removal
 
 DEFAULT_THRESHOLD = 5.0  # x noise RMS: 14 dB, false alarms exp(-25) = 1.4e-11 per voxel
 DEFAULT_ISOLATION_M = 1.0e-3  # about one lateral PSF width (0.9-1.3 mm) and the axial one (0.9 mm)
@@ -86,7 +87,7 @@ def _spline_coefficients(volume: np.ndarray, grid: VolumeGrid, wavenumber_rad_m:
     spline through the voxels follows it far below the voxel size. An envelope (real)
     volume is taken as its own baseband."""
     if np.iscomplexobj(volume):
-        base = np.asarray(volume) * np.exp(-1j * wavenumber_rad_m * grid.axes()[2])[None, None, :]
+        base = np.asarray(volume) * carrier_removal(grid, wavenumber_rad_m)[None, None, :]
         parts = [base.real, base.imag]
     else:
         parts = [np.asarray(volume)]

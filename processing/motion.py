@@ -529,6 +529,13 @@ def _bending_energy(shape, spacing_m) -> np.ndarray:
     return sum(t.T @ t for t in terms)
 
 
+def carrier_removal(grid: VolumeGrid, wavenumber_rad_m: float) -> np.ndarray:
+    """``exp(-j wavenumber z)`` at the grid's depths, complex [nz]: times a compounded IQ
+    volume, its baseband (the carrier's phase varies by ~pi per axial voxel, the baseband
+    slowly)."""
+    return np.exp(-1j * wavenumber_rad_m * grid.axes()[2])
+
+
 class BasebandResampler:
     """A compounded IQ volume's baseband on a finer grid over the same box, for the motion
     estimate.
@@ -557,7 +564,7 @@ class BasebandResampler:
             # column j: the spline through the j-th unit sample, read at u (the operator is linear)
             m = np.stack([map_coordinates(np.eye(n)[j], np.clip(u, 0, n - 1)[None], order=3, mode="mirror") for j in range(n)], axis=1)
             self._matrices.append(m.astype(np.complex64))
-        self._demodulate = np.exp(-1j * wavenumber_rad_m * grid.axes()[2]).astype(np.complex64)
+        self._demodulate = carrier_removal(grid, wavenumber_rad_m).astype(np.complex64)
 
     def __call__(self, iq: np.ndarray) -> np.ndarray:
         """complex64 [to_grid.shape], the baseband of ``iq`` (complex [grid.shape]) there."""
@@ -591,8 +598,7 @@ def warp_to_reference(iq: np.ndarray, grid: VolumeGrid, matrix: np.ndarray, wave
     if v.shape != tuple(grid.shape) or not np.iscomplexobj(v):
         raise ValueError(f"iq: expected complex {tuple(grid.shape)}, got {v.dtype} {v.shape}")
     inv = invert_pose(_checked_pose(matrix, "matrix"))
-    zs = grid.axes()[2]
-    base = v * np.exp(-1j * wavenumber_rad_m * zs)[None, None, :]
+    base = v * carrier_removal(grid, wavenumber_rad_m)[None, None, :]
     coef = spline_filter(base.real.astype(np.float64), order=3, mode="mirror") + 1j * spline_filter(base.imag.astype(np.float64), order=3, mode="mirror")
     out = np.empty(grid.shape, np.complex64)
     _warp(coef.astype(np.complex64), np.asarray(grid.origin_m, np.float64), np.asarray(grid.spacing_m, np.float64), inv, float(wavenumber_rad_m), out)

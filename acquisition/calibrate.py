@@ -1,12 +1,13 @@
-"""``ulaop calibrate IN.mcap --out CAL.toml``: the localizer's calibration, measured on a
-recording of a point phantom (:mod:`processing.calibration`).
+"""``ulaop calibrate IN.mcap [IN2.mcap ...] --out CAL.toml [--degree N]``: the localizer's
+calibration, measured on recordings of a point phantom (:mod:`processing.calibration`).
 
 Every volume of the recording is beamformed on its session's processing box and its
 points localized raw (no clutter filter: a phantom stands still, and there is no tissue
 to take out); each estimate is paired one-to-one with a known target within 2 mm (the raw depth
 is the onset's, ~0.46 mm above the point),
 the estimates of a target averaged over the volumes, and the calibration fitted to the
-targets. The targets are the phantom's known positions in the probe frame: the recorded
+targets of every recording given (``--degree``: with a position-dependent correction,
+which needs a phantom of many points: docs/calibration.md). The targets are the phantom's known positions in the probe frame: the recorded
 config's ``sim.points_m`` for the simulator's ``points`` scene, or a file's ``points_m``
 (a lab's phantom). The agent's echo delay is not seen on a phantom of linear scatterers:
 it is given (``--echo-delay-s``, measured once per agent and pulse) and written with the
@@ -28,7 +29,7 @@ from acquisition.recorded import recorded_config
 from acquisition.report import pair
 from acquisition.sync import Synchronizer
 from drivers.unit.settings import Scene
-from processing.calibration import RAW, Fit, fit_calibration
+from processing.calibration import RAW, CalibrationRefused, Fit, fit_calibration
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import frame_messages
@@ -51,7 +52,9 @@ def phantom_targets(path: Path) -> np.ndarray:
     return points
 
 
-def calibrate_recording(src: Path, targets_m: np.ndarray | None = None, echo_delay_s: float = 0.0) -> Fit:
+def phantom_estimates(src: Path, targets_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """(raw estimates, their targets) [n, 3] m of one phantom recording, each target's
+    estimates averaged over the volumes, and what was found (for the file's source line)."""
     cfg = recorded_config(src)
     if targets_m is None:
         if cfg.sim.scene != Scene.POINTS:
@@ -74,12 +77,27 @@ def calibrate_recording(src: Path, targets_m: np.ndarray | None = None, echo_del
     seen = [i for i, f in enumerate(found) if f]
     if volumes == 0:
         raise ConfigError("rf", "no volume with both units' blocks in the recording", str(src))
-    if len(seen) < MIN_TARGETS:
-        raise ConfigError("targets", f"{len(seen)} of {len(targets_m)} targets localized in {volumes} volumes (need {MIN_TARGETS}); are they inside the processing box, and 5 mm apart?", str(src))
-    raw = np.array([np.mean(found[i], axis=0) for i in seen])
-    fit = fit_calibration(raw, targets_m[seen], echo_delay_s)
+    raw = np.array([np.mean(found[i], axis=0) for i in seen]).reshape(-1, 3)
+    return raw, targets_m[seen], f"{src.name}: {len(seen)} of {len(targets_m)} targets in {volumes} volumes"
+
+
+def calibrate_recordings(sources: list[Path], targets: list[np.ndarray | None] | None = None, echo_delay_s: float = 0.0, degree: int = 0) -> Fit:
+    """The calibration fitted on the targets of one or more phantom recordings (e.g. one
+    target moved by a stage between recordings), pooled."""
+    found = [phantom_estimates(src, t) for src, t in zip(sources, targets or [None] * len(sources))]
+    raw, targets_m = np.concatenate([f[0] for f in found]), np.concatenate([f[1] for f in found])
+    where = ", ".join(str(s) for s in sources)
+    if len(raw) < MIN_TARGETS:
+        raise ConfigError("targets", f"{len(raw)} targets localized (need {MIN_TARGETS}); are they inside the processing box, and 5 mm apart? ({'; '.join(f[2] for f in found)})", where)
+    try:
+        fit = fit_calibration(raw, targets_m, echo_delay_s, degree=degree)
+    except CalibrationRefused as exc:
+        raise ConfigError("--degree", f"{exc} ({'; '.join(f[2] for f in found)})", where) from None
     rms = np.sqrt(np.mean(fit.residual_m**2, axis=0)) * 1e6
-    source = f"{src.name}: {len(seen)} of {len(targets_m)} targets in {volumes} volumes, residual RMS x {rms[0]:.1f} y {rms[1]:.1f} z {rms[2]:.1f} um"
+    source = "; ".join(f[2] for f in found) + f", residual RMS x {rms[0]:.1f} y {rms[1]:.1f} z {rms[2]:.1f} um"
+    if fit.loo_residual_m is not None:
+        loo = np.sqrt(np.mean(fit.loo_residual_m**2, axis=0)) * 1e6
+        source += f", leave-one-out RMS x {loo[0]:.1f} y {loo[1]:.1f} z {loo[2]:.1f} um"
     return dataclasses.replace(fit, calibration=dataclasses.replace(fit.calibration, source=source))
 
 
@@ -94,7 +112,22 @@ def calibration_toml(fit: Fit, command: str) -> str:
             f"axial_scale = {c.axial_scale:.6f}",
             f"lateral_scale = {c.lateral_scale:.6f}",
             f"echo_delay_s = {c.echo_delay_s:.4e}  # the agent's, given: a phantom of linear scatterers does not show it",
+            *(
+                [
+                    f"correction_degree = {c.correction_degree}  # a polynomial per axis over the phantom's box, added after offset and scales",
+                    f"correction_box_m = {_floats(c.correction_box_m)}",
+                    f"correction_x_m = {_floats(c.correction_x_m)}",
+                    f"correction_y_m = {_floats(c.correction_y_m)}",
+                    f"correction_z_m = {_floats(c.correction_z_m)}",
+                ]
+                if c.correction_degree
+                else []
+            ),
             f"source = {json.dumps(c.source)}",  # a JSON string is a TOML basic string
             "",
         ]
     )
+
+
+def _floats(values: tuple[float, ...]) -> str:
+    return "[" + ", ".join(f"{v:.9e}" for v in values) + "]"

@@ -275,18 +275,28 @@ def cmd_process(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from acquisition.calibrate import calibrate_recording, calibration_toml, phantom_targets
+    from acquisition.calibrate import calibrate_recordings, calibration_toml, phantom_targets
 
-    _readable(args.file)
+    for f in args.file:
+        _readable(f)
+    if args.targets and len(args.targets) != len(args.file):
+        raise UsageError(f"calibrate: {len(args.targets)} --targets for {len(args.file)} recordings (give one per recording, in order, or none)")
     out = Path(args.out)
-    targets = phantom_targets(Path(args.targets)) if args.targets else None
-    fit = calibrate_recording(Path(args.file), targets, args.echo_delay_s)
+    targets = [phantom_targets(Path(t)) for t in args.targets] if args.targets else None
+    fit = calibrate_recordings([Path(f) for f in args.file], targets, args.echo_delay_s, args.degree)
     command = (
-        f"ulaop calibrate {Path(args.file).name} --out {out.name}" + (f" --targets {Path(args.targets).name}" if args.targets else "") + f" --echo-delay-s {args.echo_delay_s:g} (ulaop {_version()})"
+        f"ulaop calibrate {' '.join(Path(f).name for f in args.file)} --out {out.name}"
+        + "".join(f" --targets {Path(t).name}" for t in args.targets or [])
+        + f" --echo-delay-s {args.echo_delay_s:g}"
+        + (f" --degree {args.degree}" if args.degree else "")
+        + f" (ulaop {_version()})"
     )
     out.write_text(calibration_toml(fit, command), encoding="utf-8")
     c = fit.calibration
-    print(f"{out}: onset offset {c.onset_offset_m * 1e6:.1f} um, axial scale {c.axial_scale:.5f}, lateral scale {c.lateral_scale:.5f}, echo delay {c.echo_delay_s * 1e9:.1f} ns ({c.source})")
+    correction = f", degree-{c.correction_degree} correction" if c.correction_degree else ""
+    print(
+        f"{out}: onset offset {c.onset_offset_m * 1e6:.1f} um, axial scale {c.axial_scale:.5f}, lateral scale {c.lateral_scale:.5f}{correction}, echo delay {c.echo_delay_s * 1e9:.1f} ns ({c.source})"
+    )
     return 0
 
 
@@ -464,9 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(run=cmd_process)
 
     s = verb("calibrate", "the localizer's calibration from a recording of a point phantom")
-    s.add_argument("file", help="a recording of a point phantom (the simulator's points scene, or a lab's)")
+    s.add_argument("file", nargs="+", help="recordings of a point phantom (the simulator's points scene, or a lab's), pooled")
     s.add_argument("--out", required=True, metavar="CAL.toml", help="the calibration file to write")
-    s.add_argument("--targets", metavar="FILE.toml", help="the phantom's points_m = [[x, y, z], ...] in m, probe frame (default: the simulated scene's)")
+    s.add_argument(
+        "--targets", action="append", metavar="FILE.toml", help="a recording's phantom points_m = [[x, y, z], ...] in m, probe frame, one per recording in order (default: the simulated scene's)"
+    )
+    s.add_argument("--degree", type=int, default=0, help="a position-dependent correction: a polynomial of this degree per axis (1-3; needs 2 points per coefficient, 20 for degree 2)")
     s.add_argument("--echo-delay-s", type=float, default=0.0, help="the contrast agent's echo delay behind a linear scatterer's, measured apart (docs/calibration.md)")
     s.set_defaults(run=cmd_calibrate)
 

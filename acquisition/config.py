@@ -561,7 +561,11 @@ def _settings(t: _Table, cls, given: dict | None = None, defaults: dict | None =
         rule = f.metadata
         values[f.name] = t.get(f.name, rule.get("read") or _reader(hints[f.name]), default, rule.get("check"), rule.get("why", ""))
     t.finish()
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ValueError as exc:  # a rule across fields (the class's __post_init__): "key: why"
+        key, _, why = str(exc).partition(": ")
+        raise t.error(key, why) from None
 
 
 def _session(t: _Table) -> tuple[str, int]:

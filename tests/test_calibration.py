@@ -13,7 +13,7 @@ from acquisition.config import load_calibration, load_config, shipped_calibratio
 from acquisition.pipeline import Pipeline
 from acquisition.report import pair
 from acquisition.simulation import session_physics
-from processing.calibration import Calibration, fit_calibration
+from processing.calibration import Calibration, CalibrationRefused, fit_calibration
 from tests.nodes import free_endpoint, session_config, ulaop
 
 # other points than the phantom's, 5 mm apart, inside its box
@@ -75,3 +75,86 @@ def test_calibrate_says_what_is_wrong_with_its_input(tmp_path, env):
     assert not (tmp_path / "cal.toml").exists()
     p = ulaop("process", "--session", "s", "--calibration", str(tmp_path / "cal.toml"), env=env)
     assert p.wait(timeout=60) == 2 and "offline only" in p.stderr
+
+
+def lattice_targets(n: int = 4) -> np.ndarray:
+    axes = (np.linspace(-4e-3, 4e-3, n), np.linspace(-3e-3, 3e-3, n - 1), np.linspace(11e-3, 20e-3, n))
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def distortion_m(p: np.ndarray) -> np.ndarray:
+    """A smooth position-dependent bias, up to ~25 um, of the kind one lateral scale cannot
+    express: written by hand, in mm."""
+    x, y, z = (p * 1e3).T
+    return 1e-6 * np.stack([1.5 * x + 0.8 * x * (z - 15.0) - 0.6 * y * y, -2.0 * y + 0.5 * x * y + 0.4 * (z - 15.0) ** 2, 3.0 - 0.3 * x * x + 0.7 * y * (z - 15.0)], axis=1)
+
+
+def test_a_position_dependent_correction_recovers_a_known_distortion_within_a_micrometre():
+    truth = Calibration(onset_offset_m=4.6e-4, axial_scale=1.002, lateral_scale=0.997)
+    targets = lattice_targets()  # 48 points, a lab's grid phantom
+    positions = targets + distortion_m(targets)  # what an affine calibration alone would give
+    raw = positions / np.array([truth.lateral_scale, truth.lateral_scale, truth.axial_scale])
+    raw[:, 2] -= truth.onset_offset_m / truth.axial_scale
+    plain = fit_calibration(raw, targets)
+    assert np.abs(plain.residual_m).max() > 8e-6  # offset and scales cannot express it
+    fit = fit_calibration(raw, targets, degree=2)
+    assert fit.calibration.correction_degree == 2 and len(fit.calibration.correction_x_m) == 10
+    assert np.abs(fit.residual_m).max() < 1e-6
+    assert np.abs(fit.loo_residual_m).max() < 1e-6  # exact model: leaving a point out changes nothing
+    # between the phantom's points too
+    rng = np.random.default_rng(24)
+    others = np.column_stack([rng.uniform(-3.5e-3, 3.5e-3, 50), rng.uniform(-2.5e-3, 2.5e-3, 50), rng.uniform(11.5e-3, 19.5e-3, 50)])
+    seen = others + distortion_m(others)
+    raw_others = seen / np.array([truth.lateral_scale, truth.lateral_scale, truth.axial_scale])
+    raw_others[:, 2] -= truth.onset_offset_m / truth.axial_scale
+    assert np.abs(fit.calibration.apply(raw_others) - others).max() < 1e-6
+
+
+def test_leave_one_out_shows_a_correction_that_fits_noise():
+    rng = np.random.default_rng(5)
+    targets = lattice_targets()[rng.choice(48, 22, replace=False)]  # 22 of a grid phantom's points: just enough for degree 2
+    raw = targets + rng.normal(0.0, 3e-6, targets.shape)  # no distortion, 3 um noise
+    fit = fit_calibration(raw, targets, degree=2)
+    fitted, left_out = (np.sqrt(np.mean(r**2)) for r in (fit.residual_m, fit.loo_residual_m))
+    assert left_out > 1.5 * fitted  # the fit's own residual flatters it; leave-one-out does not
+
+
+def test_a_phantom_that_cannot_support_the_correction_is_refused():
+    targets = lattice_targets()
+    with pytest.raises(CalibrationRefused, match=r"needs >= 20 phantom points, got 5"):
+        fit_calibration(targets[:5], targets[:5], degree=2)
+    flat = targets[np.isclose(targets[:, 2], targets[0, 2])]  # one depth only: 12 points
+    with pytest.raises(CalibrationRefused, match=r"spread over >= 1 mm along each axis.*z 0.00 mm"):
+        fit_calibration(np.concatenate([flat, flat]), np.concatenate([flat, flat]), degree=1)
+    two_depths = targets[targets[:, 2] < 15e-3]  # 24 points on two planes: no z^2 term
+    with pytest.raises(CalibrationRefused, match="lie on too few planes"):
+        fit_calibration(two_depths, two_depths, degree=2)
+    with pytest.raises(CalibrationRefused, match="0 to 3"):
+        fit_calibration(targets, targets, degree=4)
+
+
+def test_a_calibration_file_with_a_correction_round_trips_and_a_wrong_one_names_its_key(tmp_path):
+    from acquisition.calibrate import calibration_toml
+    from acquisition.config import ConfigError
+
+    targets = lattice_targets()
+    raw = targets - distortion_m(targets)
+    fit = fit_calibration(raw, targets, degree=2)
+    path = tmp_path / "cal.toml"
+    path.write_text(calibration_toml(fit, "test"))
+    loaded = load_calibration(path)
+    assert np.abs(loaded.apply(raw) - fit.calibration.apply(raw)).max() < 1e-8  # the file rounds the scales to 1e-6
+    path.write_text(path.read_text().replace("correction_degree = 2", "correction_degree = 1"))
+    with pytest.raises(ConfigError, match=r"correction_x_m.*4 coefficients for correction_degree 1, got 10"):
+        load_calibration(path)
+
+
+def test_calibrate_refuses_a_correction_its_phantom_cannot_support(tmp_path, env, session):
+    config = session_config(tmp_path, session, "phantom", edits={"volumes = 4": "volumes = 1"})
+    rec = tmp_path / "phantom.mcap"
+    p = ulaop("acquire", str(config), "--out", str(rec), "--listen", free_endpoint(), env=env)
+    assert p.wait(timeout=180) == 0, p.stderr
+    p = ulaop("calibrate", str(rec), "--out", str(tmp_path / "cal.toml"), "--degree", "2", env=env)
+    assert p.wait(timeout=180) == 2
+    assert "--degree" in p.stderr and "needs >= 20 phantom points, got 5" in p.stderr and "phantom.mcap" in p.stderr
+    assert not (tmp_path / "cal.toml").exists()

@@ -39,6 +39,7 @@ from drivers.unit.settings import (
     setting,
 )
 from processing import acoustics, probe
+from processing.acoustics import TransmitModel
 from processing.backends import ComputeBackend, resolve_backend
 from processing.calibration import Calibration
 
@@ -204,6 +205,7 @@ class ProcessingSettings:
     # beamformed volume is spline-interpolated onto it (processing.motion.BasebandResampler)
     motion_voxel_m: tuple[float, float, float] | None = setting(None, check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
     f_number: float = setting(1.0, check=lambda v: 0 < v <= 10)
+    transmit_model: TransmitModel = TransmitModel.APERTURE  # each transmit's arrival at a voxel (processing.acoustics)
     motion: MotionCorrection = MotionCorrection.AFFINE
     ffd_every: int = setting(10, check=lambda v: v >= 1)  # stage 2 on every n-th processed volume (the others reuse the last)
     clutter: Clutter = Clutter.SVD

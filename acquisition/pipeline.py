@@ -17,13 +17,16 @@ tissue as it is.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute_backend, processing_box
+from drivers.unit.settings import ProbeSettings, SequenceSettings
 from processing import clutter, localization, motion
-from processing.beamform import BlockBeamformer, VolumeGrid, bmode_db
+from processing.acoustics import TransmitModel
+from processing.beamform import BlockBeamformer, TransmitTiming, VolumeGrid, bmode_db
 from processing.calibration import Calibration
 from processing.transforms import apply_pose, invert_pose
 from recordings import tables
@@ -84,6 +87,19 @@ def ensemble_valid(block: list[EnsembleMember]) -> np.ndarray:
     return valid
 
 
+def transmit_timing(cfg: SessionConfig, grid: VolumeGrid) -> TransmitTiming:
+    """The beamformer's transmit timing on ``grid`` (``processing.transmit_model``)."""
+    if cfg.processing.transmit_model == TransmitModel.PLANE:
+        return TransmitTiming.plane(cfg.sequence.n_tx, grid)
+    return _finite_aperture_timing(cfg.probe, cfg.sequence, grid)
+
+
+@functools.lru_cache(maxsize=4)
+def _finite_aperture_timing(probe: ProbeSettings, seq: SequenceSettings, grid: VolumeGrid) -> TransmitTiming:
+    """Seconds to compute (512 elements for each voxel and transmit): a process keeps the last few."""
+    return TransmitTiming.finite_aperture(grid, seq.directions(), probe.element_positions(), seq.sound_speed_m_s, seq.center_frequency_hz, seq.pulse_cycles, probe.element_width_m)
+
+
 class Pipeline:
     """Feed volumes with :meth:`volume`; localizations come out per ensemble."""
 
@@ -103,6 +119,7 @@ class Pipeline:
             self.grid,
             cfg.processing.f_number,
             compute_backend(cfg, backend),
+            transmit=transmit_timing(cfg, self.grid),
         )
         self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None

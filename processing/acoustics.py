@@ -11,9 +11,13 @@ origin.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from enum import StrEnum
 
 import numba as nb
 import numpy as np
+
+from processing.fastmath import cis_turns
 
 SQRT_8_LN2 = np.sqrt(8.0 * np.log(2.0))  # FWHM = SQRT_8_LN2 * sigma for a Gaussian
 
@@ -165,42 +169,6 @@ def event_duration_s(directions: np.ndarray, element_pos_m: np.ndarray, sound_sp
     return t_end_s - earliest_fire
 
 
-def transmit_field_factor(
-    points_m: np.ndarray,
-    directions: np.ndarray,
-    aperture_radius_m: float,
-    wavelength: float,
-) -> np.ndarray:
-    """Smooth amplitude factor of a finite plane-wave transmit at each point.
-
-    A plane wave launched from a finite aperture only insonifies the prism swept by the
-    aperture along n; a point r is traced back along n to the array plane at
-    q = r - (z / n_z) n. Inside the aperture footprint (|q| < a) the factor is 1; across
-    the edge it falls off as the edge diffraction zone of the Fresnel approximation, whose
-    width grows as sqrt(lambda * z): factor = erfc((|q| - a) / (sqrt 2 s)) / 2 with
-    s = sqrt(lambda * z) / 2, i.e. one half at the geometric shadow line. The timing of
-    SPEC section 3 is unchanged; only the amplitude is weighted.
-
-    Returns float64 [n_points, n_tx].
-    """
-    pts = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
-    n = np.ascontiguousarray(directions, dtype=np.float64)
-    out = np.empty((len(pts), len(n)))
-    _field_factor(pts, n, float(aperture_radius_m), float(wavelength), out)
-    return out
-
-
-@nb.njit(parallel=True, cache=True)
-def _field_factor(pts, n, aperture_radius_m, wavelength, out):
-    for p in nb.prange(pts.shape[0]):
-        z = max(pts[p, 2], 0.0)
-        edge = 0.5 * math.sqrt(wavelength * max(z, 1e-6))
-        for i in range(n.shape[0]):
-            qx = pts[p, 0] - z * (n[i, 0] / n[i, 2])
-            qy = pts[p, 1] - z * (n[i, 1] / n[i, 2])
-            out[p, i] = 0.5 * math.erfc((math.hypot(qx, qy) - aperture_radius_m) / (math.sqrt(2.0) * edge))
-
-
 def receive_apodization(points_m: np.ndarray, element_pos_m: np.ndarray, f_number: float) -> np.ndarray:
     """The beamformer's receive weights [n, n_el]: a disc of diameter z / F around each
     point, tapered by (1 - rho^2)^2 and times the obliquity cos(theta) (the numba and CUDA
@@ -237,3 +205,162 @@ def delay_shift(points_m: np.ndarray, directions: np.ndarray, element_pos_m: np.
     a += w.sum(axis=1)[:, None, None] * nn[None]
     b = w.sum(axis=1)[:, None] * n_sum[None, :] + len(n) * wu
     return sound_speed_m_s * (np.linalg.pinv(a) @ b[..., None])[..., 0]  # minimum norm where the paths leave an axis free
+
+
+class TransmitModel(StrEnum):
+    """How the beamformer takes a transmit's arrival at a voxel (``processing.transmit_model``)."""
+
+    APERTURE = "aperture"  # the finite, sparse aperture's field (finite_aperture_transmit)
+    PLANE = "plane"  # the ideal plane wave, n_i . r / c
+
+
+ARRIVAL_WINDOW_S = 8e-7  # |E|^2 is weighed over n . r / c +- this (paper probe: its peak lies within 0.25 us)
+ARRIVAL_POINTS = 33  # 50 ns apart, a seventh of sigma_tx
+
+
+def finite_aperture_transmit(
+    points_m: np.ndarray,
+    directions: np.ndarray,
+    element_pos_m: np.ndarray,
+    sound_speed_m_s: float,
+    center_frequency_hz: float,
+    cycles: float,
+    element_width_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """How the plane wave of a finite, sparse aperture reaches each point, against the ideal one.
+
+    Each element e fires the burst (SPEC 3.4's envelope, sigma_tx) at n_i . p_e / c and
+    radiates a spherical wave of gain cos(theta) sinc(w sin(theta) / lambda) / |r - p_e|
+    (a baffled piston of width w, as on receive); the field at r is their sum, with
+    complex envelope E(t) = sum_e g_e env(t - t_e) exp(-j 2 pi f0 t_e), t_e = n_i . p_e / c
+    + |r - p_e| / c. A dense aperture without a rim gives -j lambda rho env(t - n_i . r / c)
+    exp(-j 2 pi f0 n_i . r / c) (Huygens' integral by stationary phase, rho the element
+    density). A sparse spiral of 512 elements and its 9.6 mm rim move the envelope's peak
+    by tens to hundreds of nanoseconds and the carrier's phase by up to half a period, in
+    a pattern of its own for each transmit (docs/results.md: what a beamformer that assumes
+    the ideal wave loses). Returned, per point and transmit:
+
+    - ``delay_s`` float64 [n, n_tx]: the centroid of |E(t)|^2 over n_i . r / c +-
+      ARRIVAL_WINDOW_S, less n_i . r / c: the delay of the one pulse that best stands for
+      the field, continuous in r even where two arrivals of the wave compete (its peak
+      would jump between them);
+    - ``ratio`` complex128 [n, n_tx]: E there over the dense aperture's -j lambda rho
+      exp(-j 2 pi f0 n_i . r / c), with rho = n_el / (pi a^2) the spiral's mean density
+      (a its radius): 1 for the ideal wave; its phase is the carrier's lag, its modulus
+      the field's strength (about 1 inside the insonified prism, falling off outside).
+    """
+    pts = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+    n = np.ascontiguousarray(directions, dtype=np.float64)
+    el = np.ascontiguousarray(element_pos_m, dtype=np.float64)
+    radius = float(np.max(np.hypot(el[:, 0], el[:, 1])))
+    wavelength = sound_speed_m_s / center_frequency_hz
+    delay, ratio = np.empty((len(pts), len(n))), np.empty((len(pts), len(n)), np.complex128)
+    kw2 = (np.pi * element_width_m / wavelength) ** 2
+    sigma = pulse_sigma_s(center_frequency_hz, cycles)
+    _arrival(pts, n, el, 1.0 / sound_speed_m_s, center_frequency_hz, sigma, kw2, ARRIVAL_WINDOW_S, ARRIVAL_POINTS, delay, ratio)
+    return delay, ratio / (-1j * wavelength * len(el) / (np.pi * radius**2))
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def _arrival(pts, n, el, inv_c, f0, sigma, kw2, window, n_points, delay, ratio):
+    n_el = el.shape[0]
+    step = 2.0 * window / (n_points - 1)
+    inv_s2 = 1.0 / (sigma * sigma)
+    decay = math.exp(-step * step * inv_s2)  # the Gaussian's ratio between grid steps changes by this
+    for job in nb.prange(pts.shape[0] * n.shape[0]):
+        p = job // n.shape[0]
+        i = job - p * n.shape[0]
+        t_pw = (n[i, 0] * pts[p, 0] + n[i, 1] * pts[p, 1] + n[i, 2] * pts[p, 2]) * inv_c
+        te = np.empty(n_el)
+        ar = np.empty(n_el)
+        ai = np.empty(n_el)
+        grid_re = np.zeros(n_points)
+        grid_im = np.zeros(n_points)
+        for e in range(n_el):
+            dx, dy, dz = pts[p, 0] - el[e, 0], pts[p, 1] - el[e, 1], pts[p, 2] - el[e, 2]
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            cos_t = max(dz / r, 0.0)
+            x2 = kw2 * (1.0 - cos_t * cos_t)
+            sinc = 1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880))))
+            te[e] = (n[i, 0] * el[e, 0] + n[i, 1] * el[e, 1] + n[i, 2] * el[e, 2] + r) * inv_c - t_pw  # behind the ideal arrival
+            cos_p, sin_p = cis_turns(f0 * te[e])
+            g = cos_t * sinc / r
+            ar[e] = g * cos_p  # g exp(-j 2 pi f0 t_e), less the ideal wave's phase
+            ai[e] = -g * sin_p
+            u = -window - te[e]  # the grid's Gaussian by recurrence: two exponentials per element
+            w = math.exp(-0.5 * u * u * inv_s2)
+            q = math.exp(-(2.0 * u * step + step * step) * 0.5 * inv_s2)
+            for k in range(n_points):
+                grid_re[k] += ar[e] * w
+                grid_im[k] += ai[e] * w
+                w *= q
+                q *= decay
+        energy = moment = 0.0
+        for k in range(n_points):
+            m = grid_re[k] * grid_re[k] + grid_im[k] * grid_im[k]
+            energy += m
+            moment += m * (-window + k * step)
+        t = moment / energy if energy > 0.0 else 0.0
+        er = ei = 0.0
+        for e in range(n_el):
+            u = t - te[e]
+            w = math.exp(-0.5 * u * u * inv_s2)
+            er += ar[e] * w
+            ei += ai[e] * w
+        delay[p, i] = t
+        ratio[p, i] = complex(er, ei)
+
+
+@dataclass(frozen=True)
+class TransmitField:
+    """:func:`finite_aperture_transmit` tabulated on a grid of the probe frame, for points
+    that are many and move (a simulated session's scatterers): ``delay_s`` and ``ratio``
+    [n_tx, nx, ny, nz], ``origin_m`` the centre of table point [0, 0, 0]. Read back by
+    trilinear interpolation (:meth:`at`), clamped at the table's faces."""
+
+    origin_m: tuple[float, float, float]
+    spacing_m: tuple[float, float, float]
+    delay_s: np.ndarray
+    ratio: np.ndarray
+
+    @classmethod
+    def over(cls, box_m, spacing_m, directions, element_pos_m, sound_speed_m_s, center_frequency_hz, cycles, element_width_m) -> TransmitField:
+        """The table over ``box_m`` ((x0, x1), (y0, y1), (z0, z1)) at ``spacing_m`` or finer."""
+        axes = [np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / d)) + 1)) for (lo, hi), d in zip(box_m, spacing_m)]
+        points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        delay, ratio = finite_aperture_transmit(points, directions, element_pos_m, sound_speed_m_s, center_frequency_hz, cycles, element_width_m)
+        shape = (len(directions), *(len(a) for a in axes))
+        table = lambda a, dtype: np.ascontiguousarray(a.T.reshape(shape), dtype)  # noqa: E731
+        return cls(tuple(float(a[0]) for a in axes), tuple(float(a[1] - a[0]) for a in axes), table(delay, np.float32), table(ratio, np.complex64))
+
+    def at(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(delay_s float64 [n, n_tx], ratio complex128 [n, n_tx]) at the points [n, 3]."""
+        pts = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+        delay = np.empty((len(pts), self.delay_s.shape[0]))
+        ratio = np.empty((len(pts), self.delay_s.shape[0]), np.complex128)
+        _trilinear(pts, np.asarray(self.origin_m), np.asarray(self.spacing_m), self.delay_s, self.ratio, delay, ratio)
+        return delay, ratio
+
+
+@nb.njit(parallel=True, cache=True)
+def _trilinear(pts, origin, spacing, delay_table, ratio_table, delay, ratio):
+    n_tx, nx, ny, nz = delay_table.shape
+    for p in nb.prange(pts.shape[0]):
+        fx = min(max((pts[p, 0] - origin[0]) / spacing[0], 0.0), nx - 1.0)
+        fy = min(max((pts[p, 1] - origin[1]) / spacing[1], 0.0), ny - 1.0)
+        fz = min(max((pts[p, 2] - origin[2]) / spacing[2], 0.0), nz - 1.0)
+        ix, iy, iz = min(int(fx), nx - 2), min(int(fy), ny - 2), min(int(fz), nz - 2)
+        ux, uy, uz = fx - ix, fy - iy, fz - iz
+        for i in range(n_tx):
+            d = 0.0
+            r = 0j
+            for a in range(2):
+                wa = ux if a else 1.0 - ux
+                for b in range(2):
+                    wb = wa * (uy if b else 1.0 - uy)
+                    for c in range(2):
+                        w = wb * (uz if c else 1.0 - uz)
+                        d += w * delay_table[i, ix + a, iy + b, iz + c]
+                        r += w * ratio_table[i, ix + a, iy + b, iz + c]
+            delay[p, i] = d
+            ratio[p, i] = r

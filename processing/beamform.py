@@ -1,9 +1,14 @@
 """3-D plane-wave compounded delay-and-sum on IQ data (SPEC section 3 geometry).
 
 For a voxel r, transmit i and element e the echo arrives at
-``tau = n_i . r / c + |r - p_e| / c`` (``processing.acoustics``); the IQ sample there,
-linearly interpolated, is turned back to the carrier's phase by ``exp(j 2 pi f0 tau)``
-and summed over elements (receive apodization) and transmits (compounding). The sum is
+``tau = n_i . r / c + d_i(r) + |r - p_e| / c`` (``processing.acoustics``); the IQ sample
+there, linearly interpolated, is turned back to the carrier's phase by
+``exp(j 2 pi (f0 (n_i . r / c + |r - p_e| / c) + phi_i(r)))`` and summed over elements
+(receive apodization) and transmits (compounding). (d_i, phi_i), the
+:class:`TransmitTiming`, are the finite aperture's envelope delay and carrier lag against
+the ideal plane wave (zero for SPEC section 3's ideal wave): a sparse aperture's wave
+reaches a voxel up to half a period away from n_i . r / c, differently for each
+transmit, and compounding with the ideal wave's phases moves the image (docs/results.md). The sum is
 divided by the voxel's total apodization weight: the weights change with the voxel's
 position (f-number taper, obliquity), and without the normalisation their gradient pulls
 the peak of a broad PSF toward the aperture's centre (by 0.2 mm at the field's edge).
@@ -32,6 +37,7 @@ import numba as nb
 import numpy as np
 from scipy.signal import firwin
 
+from processing import acoustics
 from processing.backends import ComputeBackend, resolve_backend
 from processing.fastmath import cis_turns
 
@@ -146,7 +152,7 @@ def rf_to_iq(rf: np.ndarray, fs_hz: float, center_frequency_hz: float, t0_s: flo
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True, nogil=True)
-def _das(iq_re, iq_im, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z, out_re, out_im):
+def _das(iq_re, iq_im, el_pos, dirs, tx_delay, tx_phase, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z, out_re, out_im):
     n_tx, n_el, n_iq = iq_re.shape
     nx, ny, nz = xs.size, ys.size, zs.size
     for col in nb.prange(nx * ny):
@@ -160,8 +166,8 @@ def _das(iq_re, iq_im, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_ap
         for i in range(n_tx):
             for iz in range(nz):
                 tau = (dirs[i, 0] * x + dirs[i, 1] * y + dirs[i, 2] * zs[iz]) * inv_c
-                tx_u[i, iz] = (tau - t0_s) * fs_iq
-                cr, ci = cis_turns(f0 * tau)
+                tx_u[i, iz] = (tau + tx_delay[i, ix, iy, iz] - t0_s) * fs_iq
+                cr, ci = cis_turns(f0 * tau + tx_phase[i, ix, iy, iz])
                 tx_re[i, iz] = cr
                 tx_im[i, iz] = ci
         acc_re = np.zeros(nz, np.float32)
@@ -213,6 +219,38 @@ def _das(iq_re, iq_im, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_ap
             out_im[ix, iy, iz] = acc_im[iz] * norm
 
 
+@dataclass(frozen=True)
+class TransmitTiming:
+    """When each transmit's wave reaches each voxel, against the ideal plane wave's
+    n_i . r / c: the envelope's delay ``delay_s`` [s] and the carrier's lag ``phase_turns``
+    [turns], float32 [n_tx, nx, ny, nz] on the beamformer's grid."""
+
+    delay_s: np.ndarray
+    phase_turns: np.ndarray
+
+    @classmethod
+    def plane(cls, n_tx: int, grid: VolumeGrid) -> TransmitTiming:
+        """The ideal plane wave of SPEC section 3: no delay, no lag."""
+        zeros = np.zeros((n_tx, *grid.shape), np.float32)
+        return cls(zeros, zeros)
+
+    @classmethod
+    def finite_aperture(
+        cls, grid: VolumeGrid, directions: np.ndarray, element_pos_m: np.ndarray, sound_speed_m_s: float, center_frequency_hz: float, cycles: float, element_width_m: float
+    ) -> TransmitTiming:
+        """The field of the array's own elements at each voxel (:func:`processing.acoustics.finite_aperture_transmit`)."""
+        points = np.stack(np.meshgrid(*grid.axes(), indexing="ij"), axis=-1).reshape(-1, 3)
+        delay, ratio = acoustics.finite_aperture_transmit(points, directions, element_pos_m, sound_speed_m_s, center_frequency_hz, cycles, element_width_m)
+        on_grid = lambda a: np.ascontiguousarray(a.T.reshape(len(directions), *grid.shape), np.float32)  # noqa: E731
+        return cls(on_grid(delay), on_grid(-np.angle(ratio) / (2.0 * np.pi)))
+
+    def check(self, n_tx: int, grid: VolumeGrid) -> TransmitTiming:
+        for name in ("delay_s", "phase_turns"):
+            if np.shape(getattr(self, name)) != (n_tx, *grid.shape):
+                raise ValueError(f"transmit.{name}: shape {np.shape(getattr(self, name))}, expected {(n_tx, *grid.shape)} (transmits x the grid)")
+        return self
+
+
 def _axes(grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xs, ys, zs = (np.ascontiguousarray(a, np.float64) for a in grid.axes())
     if zs.min() <= 0:
@@ -231,22 +269,25 @@ def das_beamform(
     grid: VolumeGrid,
     f_number: float = DEFAULT_F_NUMBER,
     backend: str = "auto",
+    transmit: TransmitTiming | None = None,
 ) -> np.ndarray:
     """Compounded IQ volume complex64 [nx, ny, nz] (a host array) from IQ channel data
     [n_tx, n_el, n_iq] (host or, for ``cuda``, device).
 
     ``f_number``: the receive aperture at depth z is a disc of diameter z / F around the
-    voxel, tapered smoothly to its rim.
+    voxel, tapered smoothly to its rim. ``transmit``: when each transmit's wave reaches
+    each voxel (e.g. :meth:`TransmitTiming.finite_aperture`); None: the ideal plane wave.
     """
     if iq.shape[:2] != (len(directions), len(element_pos_m)):
         raise ValueError(f"iq: shape {iq.shape} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
     if f_number <= 0:
         raise ValueError(f"f_number: must be positive, got {f_number}")
     xs, ys, zs = _axes(grid)
+    transmit = (transmit or TransmitTiming.plane(len(directions), grid)).check(len(directions), grid)
     if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
-        return beamform_cuda.das(iq, element_pos_m, directions, xs, ys, zs, t0_s, fs_iq_hz, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number))
+        return beamform_cuda.das(iq, element_pos_m, directions, transmit.delay_s, transmit.phase_turns, xs, ys, zs, t0_s, fs_iq_hz, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number))
     iq = np.asarray(iq)
     out_re = np.empty(grid.shape, np.float32)
     out_im = np.empty(grid.shape, np.float32)
@@ -255,6 +296,8 @@ def das_beamform(
         np.ascontiguousarray(iq.imag, np.float32),
         np.ascontiguousarray(element_pos_m, np.float64),
         np.ascontiguousarray(directions, np.float64),
+        np.ascontiguousarray(transmit.delay_s, np.float32),
+        np.ascontiguousarray(transmit.phase_turns, np.float32),
         xs,
         ys,
         zs,
@@ -291,12 +334,14 @@ class BlockBeamformer:
         backend: str = "auto",
         dtype=np.int16,
         decimation: int = DEFAULT_DECIMATION,
+        transmit: TransmitTiming | None = None,
     ):
         if tuple(block_shape[:2]) != (len(directions), len(element_pos_m)):
             raise ValueError(f"block: shape {tuple(block_shape)} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
         if f_number <= 0:
             raise ValueError(f"f_number: must be positive, got {f_number}")
         self.backend = resolve_backend(backend)
+        self.transmit = (transmit or TransmitTiming.plane(len(directions), grid)).check(len(directions), grid)
         self.geometry = (fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, decimation)
         self.staging = None
         self._device = None
@@ -307,7 +352,23 @@ class BlockBeamformer:
             mixer = demodulation_mixer(block_shape[-1], fs_hz, center_frequency_hz, t0_s)
             taps = demodulation_taps(decimation)
             self._device = beamform_cuda.DeviceBeamformer(
-                tuple(block_shape), dtype, mixer, taps, decimation, element_pos_m, directions, xs, ys, zs, t0_s, fs_hz / decimation, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number)
+                tuple(block_shape),
+                dtype,
+                mixer,
+                taps,
+                decimation,
+                element_pos_m,
+                directions,
+                self.transmit.delay_s,
+                self.transmit.phase_turns,
+                xs,
+                ys,
+                zs,
+                t0_s,
+                fs_hz / decimation,
+                center_frequency_hz,
+                1.0 / sound_speed_m_s,
+                1.0 / (2.0 * f_number),
             )
             self.staging = self._device.staging
 
@@ -317,7 +378,7 @@ class BlockBeamformer:
             return self._device(rf)
         fs_hz, t0_s, f0, c, el, dirs, grid, f_number, decimation = self.geometry
         iq, fs_iq = rf_to_iq(rf, fs_hz, f0, t0_s, decimation, backend=self.backend)
-        return das_beamform(iq, fs_iq, t0_s, f0, c, el, dirs, grid, f_number, self.backend)
+        return das_beamform(iq, fs_iq, t0_s, f0, c, el, dirs, grid, f_number, self.backend, self.transmit)
 
 
 def beamform_rf(
@@ -331,11 +392,12 @@ def beamform_rf(
     grid: VolumeGrid,
     f_number: float = DEFAULT_F_NUMBER,
     backend: str = "auto",
+    transmit: TransmitTiming | None = None,
 ) -> np.ndarray:
     """One block's RF [n_tx, n_el, n_samples] to its compounded IQ volume (a
     :class:`BlockBeamformer` for one block; a session's blocks should share one)."""
     dtype = rf.dtype if rf.dtype in (np.int16, np.float32) else np.float32
-    return BlockBeamformer(rf.shape, fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend, dtype)(rf)
+    return BlockBeamformer(rf.shape, fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend, dtype, transmit=transmit)(rf)
 
 
 def bmode_db(volume_iq: np.ndarray) -> np.ndarray:

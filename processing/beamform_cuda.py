@@ -30,9 +30,10 @@ _F32 = numba.float32
 
 
 @cuda.jit(fastmath=True)
-def _das_kernel(iq, el, dirs, xs, ys, zs, t0, fs_iq, f0, inv_c, half_aperture_per_z, out):
+def _das_kernel(iq, el, dirs, tx_delay, tx_phase, xs, ys, zs, t0, fs_iq, f0, inv_c, half_aperture_per_z, out):
     """``out[ix, iy, iz, 0 | 1]`` (real, imaginary) of the compounded voxel, from IQ
-    complex64 [n_tx, n_el, n_iq]; every scalar argument float32."""
+    complex64 [n_tx, n_el, n_iq] and the transmit timing [n_tx, nx, ny, nz] (the CPU
+    kernel's ``TransmitTiming``); every scalar argument float32."""
     nx, ny, nz = xs.shape[0], ys.shape[0], zs.shape[0]
     v = cuda.grid(1)
     if v >= nx * ny * nz:
@@ -47,8 +48,8 @@ def _das_kernel(iq, el, dirs, xs, ys, zs, t0, fs_iq, f0, inv_c, half_aperture_pe
     tx_im = cuda.local.array(MAX_TX, numba.float32)
     for i in range(n_tx):
         tau = (dirs[i, 0] * x + dirs[i, 1] * y + dirs[i, 2] * z) * inv_c
-        tx_u[i] = (tau - t0) * fs_iq
-        turns = f0 * tau
+        tx_u[i] = (tau + tx_delay[i, ix, iy, iz] - t0) * fs_iq
+        turns = f0 * tau + tx_phase[i, ix, iy, iz]
         phase = _TWO_PI * (turns - _F32(math.floor(turns)))  # reduced first: float32 keeps its phase
         tx_re[i] = math.cos(phase)
         tx_im[i] = math.sin(phase)
@@ -173,13 +174,13 @@ def _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> list:
     return [np.float32(v) for v in (t0_s, fs_iq, f0, inv_c, half_aperture_per_z)]
 
 
-def das(iq, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> np.ndarray:
+def das(iq, el_pos, dirs, tx_delay, tx_phase, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> np.ndarray:
     """The compounded volume complex64 [nx, ny, nz] (host array) from IQ [n_tx, n_el, n_iq]
     (host, or on the device from :func:`rf_to_iq`)."""
     if iq.shape[0] > MAX_TX:
         raise ValueError(f"iq: {iq.shape[0]} transmits, the cuda backend handles at most {MAX_TX}")
     out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
-    args = [_to_kernel(iq, np.complex64), *(_to_kernel(a, np.float32) for a in (el_pos, dirs, xs, ys, zs))]
+    args = [_to_kernel(iq, np.complex64), *(_to_kernel(a, np.float32) for a in (el_pos, dirs, tx_delay, tx_phase, xs, ys, zs))]
     _das_kernel[_blocks(out.size // 2), THREADS](*args, *_scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z), out)
     return np.ascontiguousarray(out.copy_to_host().view(np.complex64)[..., 0])
 
@@ -196,7 +197,7 @@ class DeviceBeamformer:
     saves one host copy. Not thread-safe (one block at a time, as the processing node's
     worker calls it)."""
 
-    def __init__(self, block_shape: tuple[int, int, int], dtype, mixer, taps, decimation: int, el_pos, dirs, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z):
+    def __init__(self, block_shape: tuple[int, int, int], dtype, mixer, taps, decimation: int, el_pos, dirs, tx_delay, tx_phase, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z):
         n_tx, n_el, n_samples = block_shape
         if n_tx > MAX_TX:
             raise ValueError(f"block: {n_tx} transmits, the cuda backend handles at most {MAX_TX}")
@@ -208,7 +209,7 @@ class DeviceBeamformer:
         self._out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
         self._host_out = cuda.pinned_array(self._out.shape, np.float32)
         self._mixer, self._taps = cuda.to_device(mixer), cuda.to_device(taps)
-        self._geometry = [cuda.to_device(np.ascontiguousarray(a, np.float32)) for a in (el_pos, dirs, xs, ys, zs)]
+        self._geometry = [cuda.to_device(np.ascontiguousarray(a, np.float32)) for a in (el_pos, dirs, tx_delay, tx_phase, xs, ys, zs)]
         self._scalars = _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z)
 
     def __call__(self, rf) -> np.ndarray:

@@ -110,3 +110,32 @@ class IndependentPhysics(SessionPhysics):
         pos = np.concatenate([apply_pose(inv, static.positions_m), apply_pose(inv, bubbles) if len(bubbles) else np.empty((0, 3))])
         rc = np.concatenate([static.amplitudes, np.full(len(bubbles), self.bubble_rc)])
         return must_rf(self, pos, rc, self.attenuation_db_cm_mhz)
+
+
+def must_transmit_field(physics: SessionPhysics, points_m: np.ndarray, window_s: float = 5e-7, n_times: int = 1001) -> np.ndarray:
+    """SIMUS3's own transmit field (PFIELD3, one-way) at points [n, 3]: its complex envelope
+    where its magnitude peaks within ``n_i . r / c +- window_s``, the ideal plane wave's
+    phase taken out, complex128 [n, n_tx]: what ``acoustics.finite_aperture_transmit``'s
+    ratio stands for, up to one constant factor (SIMUS3's pulse and normalisation)."""
+    import pymust
+    from pymust.utils import Options
+
+    g = physics.geometry
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    delays, shift = firing_delays_s(physics)
+    out = np.empty((len(pts), len(delays)), np.complex128)
+    options = Options()
+    options.dBThresh = DB_THRESHOLD
+    options.WaitBar = False
+    for i, d in enumerate(delays):
+        column = lambda a: a.reshape(-1, 1, 1)  # noqa: E731
+        _, spectrum, idx = pymust.pfield3(column(pts[:, 0]), column(pts[:, 1]), column(pts[:, 2]), d[None], must_param(physics), False, copy.deepcopy(options))
+        f_hz = np.linspace(0.0, 2.0 * physics.sequence.center_frequency_hz, len(idx))[idx]  # pfield3's frequency samples
+        spectrum = spectrum.reshape(len(pts), -1)
+        for k, r in enumerate(pts):
+            ideal = g.directions[i] @ r / g.sound_speed_m_s
+            t = ideal + shift[i] + np.linspace(-window_s, window_s, n_times)
+            analytic = np.exp(2j * np.pi * np.outer(t, f_hz)) @ np.conj(spectrum[k])
+            peak = int(np.argmax(np.abs(analytic)))
+            out[k, i] = analytic[peak] * np.exp(-2j * np.pi * g.carrier_hz * (t[peak] - shift[i] - ideal))  # the carrier at the ideal arrival
+    return out

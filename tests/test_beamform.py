@@ -10,7 +10,7 @@ from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.backends import cuda_available, cuda_emulated, resolve_backend
-from processing.beamform import BlockBeamformer, VolumeGrid, das_beamform, rf_to_iq
+from processing.beamform import BlockBeamformer, TransmitTiming, VolumeGrid, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
@@ -40,7 +40,17 @@ def channel_data(cfg, points, angles_rad=None):
 
 
 def beamform(cfg, iq, fs_iq, seq, grid, f_number=1.0, backend="cpu"):
-    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, cfg.probe.element_positions(), seq.directions(), grid, f_number, backend)
+    """With the simulator's transmit: the finite aperture's (the beamformer's default model)."""
+    el = cfg.probe.element_positions()
+    transmit = TransmitTiming.finite_aperture(grid, seq.directions(), el, seq.sound_speed_m_s, seq.center_frequency_hz, seq.pulse_cycles, cfg.probe.element_width_m)
+    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid, f_number, backend, transmit)
+
+
+def random_timing(n_tx: int, grid: VolumeGrid, seed: int) -> TransmitTiming:
+    """A transmit timing of the size of a sparse aperture's: +-100 ns, any carrier lag."""
+    rng = np.random.default_rng(seed)
+    shape = (n_tx, *grid.shape)
+    return TransmitTiming(rng.uniform(-1e-7, 1e-7, shape).astype(np.float32), rng.uniform(-0.5, 0.5, shape).astype(np.float32))
 
 
 def refined_peak(volume: np.ndarray, grid: VolumeGrid) -> np.ndarray:
@@ -76,8 +86,11 @@ def test_point_scatterers_come_out_within_a_tenth_of_a_wavelength(paper, point, 
     assert np.all(np.abs(err) < WAVELENGTH / 10), f"error {err * 1e6} um"
 
 
-def reference_das(iq, fs_iq, t0, f0, c, el, dirs, points, f_number):
-    """Plain numpy, straight from the formula: no tricks, no numba."""
+def reference_das(iq, fs_iq, t0, f0, c, el, dirs, points, f_number, delay=None, phase=None):
+    """Plain numpy, straight from the formula: no tricks, no numba. ``delay`` [s] and
+    ``phase`` [turns], [n_tx, n_points]: the transmit's envelope delay and carrier lag."""
+    delay = np.zeros((len(dirs), len(points))) if delay is None else delay
+    phase = np.zeros((len(dirs), len(points))) if phase is None else phase
     out = np.zeros(len(points), complex)
     for p_i, r in enumerate(points):
         total, weights = 0j, 0.0
@@ -87,12 +100,12 @@ def reference_das(iq, fs_iq, t0, f0, c, el, dirs, points, f_number):
             weights += weight
             for i, n in enumerate(dirs):
                 tau = n @ r / c + np.linalg.norm(r - pe) / c
-                u = (tau - t0) * fs_iq
+                u = (tau + delay[i, p_i] - t0) * fs_iq
                 k = int(np.floor(u))
                 if k < 0 or k + 1 >= iq.shape[-1]:
                     continue
                 sample = (1 - (u - k)) * iq[i, e, k] + (u - k) * iq[i, e, k + 1]
-                total += weight * sample * np.exp(2j * np.pi * f0 * tau)
+                total += weight * sample * np.exp(2j * np.pi * (f0 * tau + phase[i, p_i]))
         out[p_i] = total / weights  # normalised by the voxel's apodization weight
     return out
 
@@ -105,11 +118,13 @@ def test_fast_beamformer_matches_the_numpy_reference(paper, backend):
     iq = np.ascontiguousarray(iq_full[:, sel])
     el = paper.probe.element_positions()[sel]
     grid = VolumeGrid.spanning((-0.0025, 0.0015), (-0.0005, 0.0015), (0.015, 0.021), (3, 2, 5))
-    fast = das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), grid, 1.0, backend)
     xs, ys, zs = grid.axes()
     pts = np.array([(x, y, z) for x in xs for y in ys for z in zs])
-    ref = reference_das(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), pts, 1.0).reshape(grid.shape)
-    assert np.max(np.abs(fast - ref)) / np.max(np.abs(ref)) < 1e-3
+    for transmit in (None, random_timing(seq.n_tx, grid, 6)):
+        fast = das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), grid, 1.0, backend, transmit)
+        timing = {} if transmit is None else {"delay": transmit.delay_s.reshape(seq.n_tx, -1).astype(np.float64), "phase": transmit.phase_turns.reshape(seq.n_tx, -1).astype(np.float64)}
+        ref = reference_das(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), pts, 1.0, **timing).reshape(grid.shape)
+        assert np.max(np.abs(fast - ref)) / np.max(np.abs(ref)) < 1e-3
 
 
 def minus_6db_width(profile: np.ndarray, step: float) -> float:
@@ -217,7 +232,8 @@ def test_blocks_beamformed_on_the_device_equal_the_cpus(paper):
     el = paper.probe.element_positions()[sel]
     grid = VolumeGrid.spanning((0.0008, 0.0012), (-0.0002, 0.0002), (0.0155, 0.0165), (2, 2, 3))
     args = (first.shape, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid)
-    device, cpu = BlockBeamformer(*args, backend="cuda"), BlockBeamformer(*args, backend="cpu")
+    transmit = random_timing(seq.n_tx, grid, 7)
+    device, cpu = BlockBeamformer(*args, backend="cuda", transmit=transmit), BlockBeamformer(*args, backend="cpu", transmit=transmit)
     assert device.staging is not None and cpu.staging is None
     on_device = [device(first)]
     device.staging[...] = second

@@ -18,7 +18,8 @@ from scipy.signal import hilbert
 
 from acquisition.config import load_config
 from acquisition.simulation import session_physics
-from tests.independent import IndependentPhysics, must_rf
+from processing import acoustics
+from tests.independent import IndependentPhysics, must_rf, must_transmit_field
 
 
 def independent(config: str = "acquisition/configs/phantom.toml") -> IndependentPhysics:
@@ -73,3 +74,24 @@ def test_the_independent_session_renders_int16_per_unit_with_the_echo_where_spec
     peak = np.argmax(np.abs(rf), axis=1)
     nearest = np.min(np.abs(peak[None, :] - (tau - g.t0_s) * g.fs_hz), axis=0)
     assert np.median(nearest) < 3.0  # samples: a pulse half-length is ~8
+
+
+def test_the_finite_aperture_transmit_model_agrees_with_simus3s_field():
+    """The carrier's lag behind the ideal plane wave, from our model of the sparse
+    aperture's field (acoustics.finite_aperture_transmit) and from SIMUS3's PFIELD3, at
+    points over the paper's box: up to one constant (the two pulses' own phase), they
+    agree where the wave is strong; the lag itself is a sizeable part of a period."""
+    physics = independent()
+    g = physics.geometry
+    rng = np.random.default_rng(24)
+    points = np.column_stack([rng.uniform(-3.5e-3, 3.5e-3, 16), rng.uniform(-2e-3, 2.5e-3, 16), rng.uniform(10.5e-3, 17.5e-3, 16)])
+    _, ours = acoustics.finite_aperture_transmit(points, g.directions, g.element_pos_m, g.sound_speed_m_s, g.carrier_hz, physics.sequence.pulse_cycles, g.element_width_m)
+    theirs = must_transmit_field(physics, points)
+    ratio = (theirs / ours).ravel()
+    constant = np.median(ratio.real) + 1j * np.median(ratio.imag)
+    apart = np.abs(np.angle(ratio / constant)) / (2 * np.pi)  # turns
+    strong = np.abs(ours).ravel() > 0.5
+    assert strong.sum() > 60
+    assert np.median(apart) < 0.01 and apart[strong].max() < 0.05, (np.median(apart), apart[strong].max())
+    lag = np.abs(np.angle(ours)).ravel() / (2 * np.pi)
+    assert np.percentile(lag, 90) > 0.05  # what a beamformer assuming the ideal wave gets wrong

@@ -11,6 +11,7 @@ import pytest
 from scipy.signal import hilbert
 
 from acquisition.config import builtin_config_path, load_config
+from acquisition.simulation import session_physics
 from drivers.sim import scenes
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
@@ -59,13 +60,16 @@ def test_echo_envelope_peaks_at_two_way_travel_time_on_every_channel(paper, poin
     column = {g: c for c, g in enumerate(paper.probe.elements)}
     clean = phys.render_float(0)
     data = phys.render(0)
+    g = phys.geometry
+    # the finite aperture's wave reaches r this much behind the ideal n . r / c (its envelope's centroid)
+    behind, _ = acoustics.finite_aperture_transmit(r[None], g.directions, g.element_pos_m, C, F0, seq.pulse_cycles, g.element_width_m)
     for unit in paper.units:
         pos = grid_xy(unit.elements)
         exact, _ = envelope_peak_times(clean[:, [column[g] for g in unit.elements]], seq.t0_s, seq.fs_hz)
         measured, peak = envelope_peak_times(data[unit.name], seq.t0_s, seq.fs_hz)
         for i, (ax, ay) in enumerate(seq.angles_rad):
             n = np.array([np.sin(ax), np.sin(ay), np.sqrt(1 - np.sin(ax) ** 2 - np.sin(ay) ** 2)])
-            expected = (n @ r + np.linalg.norm(r - pos, axis=1)) / C
+            expected = (n @ r + np.linalg.norm(r - pos, axis=1)) / C + behind[0, i]
             # the physics itself, every channel
             assert np.max(np.abs(exact[i] - expected)) * seq.fs_hz < 0.25
             # the int16 data a unit delivers, where the echo stands well above the noise
@@ -117,13 +121,48 @@ def test_receive_window_holds_every_echo_of_the_imaged_box(paper):
     assert t.min() >= seq.t0_s and t.max() <= seq.t0_s + seq.n_samples / seq.fs_hz
 
 
-def test_transmit_field_is_full_inside_the_beam_half_at_its_edge_and_fades_outside():
-    n = acoustics.plane_wave_directions(np.radians([[10.0, 0.0]]))
-    a, wl, z = 4.8e-3, C / F0, 0.02
-    shift = z * n[0, 0] / n[0, 2]  # the beam's axis moves by z tan(theta) at depth z
-    pts = np.array([[shift, 0, z], [shift + a, 0, z], [shift + a + 4e-3, 0, z]])
-    w = acoustics.transmit_field_factor(pts, n, a, wl)[:, 0]
-    assert w[0] > 0.999 and w[1] == pytest.approx(0.5, abs=1e-9) and w[2] < 0.01
+def dense_disc(radius_m: float, pitch_m: float) -> np.ndarray:
+    """Every site of a square grid inside a disc: an aperture dense enough for Huygens."""
+    u = np.arange(-radius_m, radius_m + pitch_m / 2, pitch_m)
+    xy = np.array([(x, y) for x in u for y in u if np.hypot(x, y) <= radius_m])
+    return np.column_stack([xy, np.zeros(len(xy))])
+
+
+def test_a_wide_dense_aperture_gives_the_ideal_plane_wave_where_its_wave_is_plane():
+    """Huygens by stationary phase: sum_e exp(-j k r_e) / r_e over a dense aperture of
+    density rho -> -j lambda rho exp(-j k z) far from the rim, so the ratio to the ideal
+    wave is 1 and the arrival is n . r / c; a point outside the insonified prism gets next
+    to nothing (only the rim's edge waves)."""
+    wl = C / F0
+    el = dense_disc(12e-3, wl / 4)
+    n = acoustics.plane_wave_directions(np.radians([[0.0, 0.0], [10.0, 0.0]]))
+    z = 0.01
+    inside = np.array([[0.0, 0.0, z], [0.0, 1e-3, z]])
+    delay, ratio = acoustics.finite_aperture_transmit(inside, n, el, C, F0, 3.0, 1e-9)
+    # the finite disc's own rim still adds an edge wave 4.6 mm behind: its ripple is a few %
+    assert np.abs(np.abs(ratio) - 1.0).max() < 0.1, ratio
+    assert np.abs(np.angle(ratio)).max() < 2 * np.pi * 0.03, np.angle(ratio)  # within 3 % of a period
+    assert np.abs(delay).max() < 10e-9, delay
+    outside = np.array([[20e-3, 0.0, z]])
+    _, far = acoustics.finite_aperture_transmit(outside, n[:1], el, C, F0, 3.0, 1e-9)
+    assert np.abs(far[0, 0]) < 0.1
+
+
+def test_the_transmit_table_reads_back_the_field_where_it_was_computed_and_between():
+    paper_probe = session_physics(load_config(builtin_config_path("paper")))
+    g = paper_probe.geometry
+    field = acoustics.TransmitField.over(((-1e-3, 1e-3), (-1e-3, 1e-3), (14e-3, 16e-3)), (2.5e-4, 2.5e-4, 5e-4), g.directions, g.element_pos_m, C, F0, 3.0, g.element_width_m)
+    nodes = np.array([[-1e-3, -1e-3, 14e-3], [0.0, 0.0, 15e-3], [1e-3, 1e-3, 16e-3]])
+    delay, ratio = field.at(nodes)
+    exact_delay, exact_ratio = acoustics.finite_aperture_transmit(nodes, g.directions, g.element_pos_m, C, F0, 3.0, g.element_width_m)
+    assert np.abs(delay - exact_delay).max() < 1e-12 and np.abs(ratio - exact_ratio).max() < 1e-5
+    between = np.array([[0.1e-3, -0.05e-3, 15.2e-3]])
+    d, r = field.at(between)
+    ed, er = acoustics.finite_aperture_transmit(between, g.directions, g.element_pos_m, C, F0, 3.0, g.element_width_m)
+    assert np.abs(np.angle(r / er)).max() < 2 * np.pi * 0.05  # the phase within 5 % of a period, 1/16 of a wavelength apart
+    clamped, _ = field.at(np.array([[5e-3, 0.0, 15e-3]]))  # beyond the table: its face's value
+    face, _ = field.at(np.array([[1e-3, 0.0, 15e-3]]))
+    assert np.array_equal(clamped, face)
 
 
 def test_speckle_is_fully_developed(paper):

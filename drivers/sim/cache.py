@@ -19,9 +19,9 @@ import numpy as np
 
 from drivers.sim.simulator import SessionPhysics
 
-# Bump when a change to the physics changes rendered data. 3: depth-sorted scatterers, the
-# interleaved convolution, the transmit phase by cis_turns, the channel noise from two streams.
-PHYSICS_VERSION = "3"
+# Bump when a change to the physics changes rendered data. 4: the transmit field of the finite,
+# sparse aperture (acoustics.finite_aperture_transmit) instead of the ideal plane wave.
+PHYSICS_VERSION = "4"
 
 
 def cache_root(configured: str | None = None) -> Path:

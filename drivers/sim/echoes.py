@@ -1,15 +1,20 @@
 """Linear pulse-echo channel data of point scatterers, exactly per SPEC section 3.
 
 A scatterer at r with amplitude A gives, on element e for transmit i,
-``A * T_i(r) * D_e(r) * (r_ref / |r - p_e|) * w(t - n_i.r/c - |r - p_e|/c)`` where w is
-the echo waveform (the two-way pulse a(t) for tissue, the Marmottant echo for a bubble),
-T_i the transmit field factor, D_e the element directivity (soft-baffle piston) and
-1/|r - p_e| the spherical spreading of the echo.
+``A * R_i(r) * D_e(r) * (r_ref / |r - p_e|) * w(t - n_i.r/c - d_i(r) - |r - p_e|/c)``,
+carrier phase ``exp(-j 2 pi f0 (n_i.r/c + |r - p_e|/c))``, where w is the echo waveform
+(the two-way pulse a(t) for tissue, the Marmottant echo for a bubble), D_e the element
+directivity (soft-baffle piston), 1/|r - p_e| the spherical spreading of the echo, and
+(d_i, R_i) the transmit field of the finite aperture at r
+(:func:`processing.acoustics.finite_aperture_transmit`): its envelope's delay behind the
+ideal plane wave and its complex amplitude against it (1 and 0 for the ideal wave, the
+SPEC section 3 timing).
 
 Everything is summed on the complex envelope around the carrier f0, so the RF is
 ``Re{env(t) exp(j 2 pi f0 t)}`` and each contribution is ``coef * e(t - tau)`` with
-``coef = A T D / r * exp(-j 2 pi f0 tau)``: the phase, which carries the timing to a
-fraction of a nanosecond, is exact, and only the slowly varying envelope e is sampled.
+``coef = A R D / r * exp(-j 2 pi f0 (n.r/c + |r - p|/c))``: the phase, which carries the
+timing to a fraction of a nanosecond, is exact, and only the slowly varying envelope e is
+sampled.
 The phasor factors into a transmit part (per scatterer and transmit) and a receive part
 (per scatterer and element), so one sincos serves nine transmits.
 
@@ -188,25 +193,33 @@ def _taps(out, t0_s, fs, f, el_pos, pos, tx_delay, tx_coef, table, table_t0, ove
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def _transmit_kernel(pos, dirs, amplitudes, weights, inv_c, f, tx_delay, tx_coef):
+def _transmit_kernel(pos, dirs, amplitudes, field_delay, field_ratio, inv_c, f, tx_delay, tx_coef):
     for s in nb.prange(pos.shape[0]):
         for i in range(dirs.shape[0]):
             tau = (dirs[i, 0] * pos[s, 0] + dirs[i, 1] * pos[s, 1] + dirs[i, 2] * pos[s, 2]) * inv_c
-            tx_delay[s, i] = tau
+            tx_delay[s, i] = tau + field_delay[s, i]
             cos_p, sin_p = cis_turns(f * tau)
-            a = amplitudes[s] * weights[s, i]
-            tx_coef[s, i] = complex(a * cos_p, -a * sin_p)
+            tx_coef[s, i] = amplitudes[s] * field_ratio[s, i] * complex(cos_p, -sin_p)
 
 
-def _transmit_terms(geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, tx_weights: np.ndarray):
-    """Per scatterer and transmit: the wavefront's arrival ``n_i . r / c`` [s] (SPEC section 3,
-    ``acoustics.transmit_delays``) and ``A T_i exp(-j 2 pi f0 tau)`` (complex64), in parallel."""
+@dataclass(frozen=True)
+class TransmitAt:
+    """The transmit field at each scatterer (:func:`processing.acoustics.finite_aperture_transmit`):
+    envelope delay behind the ideal plane wave [s] and complex amplitude against it, [n_s, n_tx]."""
+
+    delay_s: np.ndarray
+    ratio: np.ndarray
+
+
+def _transmit_terms(geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, field: TransmitAt):
+    """Per scatterer and transmit: the envelope's arrival ``n_i . r / c + d_i(r)`` [s] and
+    ``A R_i(r) exp(-j 2 pi f0 n_i . r / c)`` (complex64), in parallel."""
     n = len(positions_m)
     tx_delay = np.empty((n, len(geometry.directions)))
     tx_coef = np.empty((n, len(geometry.directions)), np.complex64)
     _transmit_kernel(
         np.ascontiguousarray(positions_m, np.float64), np.ascontiguousarray(geometry.directions, np.float64), np.ascontiguousarray(amplitudes, np.float64),
-        np.ascontiguousarray(tx_weights, np.float64), 1.0 / geometry.sound_speed_m_s, geometry.carrier_hz, tx_delay, tx_coef,
+        np.ascontiguousarray(field.delay_s, np.float64), np.ascontiguousarray(field.ratio, np.complex128), 1.0 / geometry.sound_speed_m_s, geometry.carrier_hz, tx_delay, tx_coef,
     )  # fmt: skip
     return tx_delay, tx_coef
 
@@ -217,14 +230,14 @@ def _common_args(geometry: EchoGeometry):
     return geometry.carrier_hz, np.ascontiguousarray(geometry.element_pos_m, np.float64), kw2
 
 
-def add_pulse_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, tx_weights: np.ndarray, pulse_cycles: float) -> None:
+def add_pulse_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, field: TransmitAt, pulse_cycles: float) -> None:
     """Add the echoes of many linear scatterers (two-way pulse a(t)) to ``env_out``.
 
     Parameters
     ----------
     env_out : complex64 [n_tx, n_el, n_samples], the complex envelope around the carrier
         at the receive samples ``t0_s + k / fs_hz``; updated in place.
-    positions_m : [n_s, 3] probe frame; amplitudes : [n_s]; tx_weights : [n_s, n_tx].
+    positions_m : [n_s, 3] probe frame; amplitudes : [n_s]; field : the transmit field there.
     """
     if len(positions_m) == 0:
         return
@@ -233,14 +246,14 @@ def add_pulse_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m: n
     kernel = acoustics.two_way_pulse_envelope(np.arange(-half, half + 1) / g.fs_hz, g.carrier_hz, pulse_cycles).astype(np.float32)
     # Impulse row m sits at t0 - half/fs + m/fs, so output k gathers rows k .. k + 2 half.
     impulses = np.zeros(env_out.shape[:2] + (g.n_samples + 2 * half,), np.complex64)
-    tx_delay, tx_coef = _transmit_terms(g, positions_m, amplitudes, tx_weights)
+    tx_delay, tx_coef = _transmit_terms(g, positions_m, amplitudes, field)
     f, el_pos, kw2 = _common_args(g)
     _splat(impulses, g.t0_s - half / g.fs_hz, g.fs_hz, f, el_pos, np.ascontiguousarray(positions_m, np.float64), tx_delay, tx_coef, g.sound_speed_m_s, kw2, REFERENCE_RANGE_M, ELEMENT_BLOCK)
     n_rows = env_out.shape[0] * env_out.shape[1]
     _convolve_rows(env_out.reshape(n_rows, -1), impulses.reshape(n_rows, -1), kernel)
 
 
-def add_waveform_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, tx_weights: np.ndarray, waveform: EchoWaveform) -> None:
+def add_waveform_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m: np.ndarray, amplitudes: np.ndarray, field: TransmitAt, waveform: EchoWaveform) -> None:
     """Add the echoes of a few scatterers with an arbitrary waveform (exact table reads).
 
     Same layout as :func:`add_pulse_echoes`; ``waveform`` is the echo's envelope table
@@ -252,7 +265,7 @@ def add_waveform_echoes(env_out: np.ndarray, geometry: EchoGeometry, positions_m
     oversampling = int(round(waveform.rate_hz / g.fs_hz))
     if abs(oversampling * g.fs_hz - waveform.rate_hz) > 1e-6 * waveform.rate_hz:
         raise ValueError("waveform.rate_hz must be a whole multiple of the receive rate")
-    tx_delay, tx_coef = _transmit_terms(g, positions_m, amplitudes, tx_weights)
+    tx_delay, tx_coef = _transmit_terms(g, positions_m, amplitudes, field)
     f, el_pos, kw2 = _common_args(g)
     _taps(
         env_out,

@@ -25,6 +25,8 @@ HEADROOM = 0.5  # volume 0's peak sits at half of full scale: later volumes may 
 BUBBLE_SOLVE_RATE_HZ = 500e6  # Marmottant integration output rate (32 points per 7.8 MHz period)
 BUBBLE_RING_S = 4e-6  # the echo is followed this long after the pulse (ring-down)
 WIRE_DEPTH_FRACTION = 0.5  # the wire sits in the middle of the depth window
+FIELD_TABLE_SPACING_M = (2.5e-4, 2.5e-4, 5.0e-4)  # the transmit field's table for many scatterers (speckle)
+FIELD_EXACT_POINTS = 256  # up to this many scatterers (points, bubbles) get the field computed exactly
 
 
 @dataclass(frozen=True)
@@ -139,20 +141,35 @@ class SessionPhysics:
         """Noise-free RF of every element, float32 [n_tx, 512, n_samples] (arbitrary units)."""
         g = self.geometry
         inv = invert_pose(self.poses[volume])
-        aperture = self.probe.aperture_radius_m
-        wl = self.sequence.wavelength_m
         env = np.zeros((self.sequence.n_tx, len(self.probe.elements), g.n_samples), np.complex64)
         static = self.static_scatterers
         if len(static.amplitudes):
             pos = apply_pose(inv, static.positions_m)
-            weights = acoustics.transmit_field_factor(pos, g.directions, aperture, wl)
-            echoes.add_pulse_echoes(env, g, pos, static.amplitudes, weights, self.sequence.pulse_cycles)
+            echoes.add_pulse_echoes(env, g, pos, static.amplitudes, self.transmit_at(pos), self.sequence.pulse_cycles)
         bubble_ref, _, _ = self.bubbles(volume)
         if len(bubble_ref):
             pos = apply_pose(inv, bubble_ref)
-            weights = acoustics.transmit_field_factor(pos, g.directions, aperture, wl)
-            echoes.add_waveform_echoes(env, g, pos, np.ones(len(pos)), weights, self.bubble_waveform)
+            echoes.add_waveform_echoes(env, g, pos, np.ones(len(pos)), self.transmit_at(pos), self.bubble_waveform)
         return echoes.envelope_to_rf(env, g)
+
+    def transmit_at(self, positions_m: np.ndarray) -> echoes.TransmitAt:
+        """The finite aperture's transmit field at scatterers of the probe frame: computed
+        for few (the points and bubbles that are localized), read off a table for many."""
+        if len(positions_m) <= FIELD_EXACT_POINTS:
+            return echoes.TransmitAt(*self._field(positions_m))
+        return echoes.TransmitAt(*self.transmit_table.at(positions_m))
+
+    def _field(self, positions_m: np.ndarray):
+        g, seq = self.geometry, self.sequence
+        return acoustics.finite_aperture_transmit(positions_m, g.directions, g.element_pos_m, g.sound_speed_m_s, g.carrier_hz, seq.pulse_cycles, g.element_width_m)
+
+    @cached_property
+    def transmit_table(self) -> acoustics.TransmitField:
+        """The transmit field over the receive box and as far as the probe moves around it."""
+        g, margin = self.geometry, self.sim.motion_peak_m + FIELD_TABLE_SPACING_M[0]
+        half = self.half_width_m + margin
+        box = ((-half, half), (-half, half), (max(self.depth_m[0] - margin, 1e-4), self.depth_m[1] + margin))
+        return acoustics.TransmitField.over(box, FIELD_TABLE_SPACING_M, g.directions, g.element_pos_m, g.sound_speed_m_s, g.carrier_hz, self.sequence.pulse_cycles, g.element_width_m)
 
     @cached_property
     def scale(self) -> tuple[float, float]:

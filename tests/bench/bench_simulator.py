@@ -51,7 +51,7 @@ def main(argv=None) -> dict:
 
     g = phys.geometry
     pos = apply_pose(invert_pose(phys.poses[1]), phys.static_scatterers.positions_m)
-    w = acoustics.transmit_field_factor(pos, g.directions, cfg.probe.aperture_radius_m, cfg.sequence.wavelength_m)
+    w = phys.transmit_at(pos)
     amp = phys.static_scatterers.amplitudes
     f0, cycles, fs = cfg.sequence.center_frequency_hz, cfg.sequence.pulse_cycles, cfg.sequence.fs_hz
     half = acoustics.pulse_half_duration_s(f0, cycles)

@@ -24,7 +24,7 @@ from numba import cuda, types  # noqa: E402
 from processing import beamform_cuda  # noqa: E402
 
 SIGNATURES = {
-    "_das_kernel": (types.complex64[:, :, ::1], *(types.float32[:, ::1],) * 2, *(types.float32[::1],) * 3, *(types.float32,) * 5, types.float32[:, :, :, ::1]),
+    "_das_kernel": (types.complex64[:, :, ::1], *(types.float32[:, ::1],) * 2, *(types.float32[:, :, :, ::1],) * 2, *(types.float32[::1],) * 3, *(types.float32,) * 5, types.float32[:, :, :, ::1]),
     "_demodulate_kernel": (types.int16[:, ::1], types.complex64[::1], types.float32[::1], types.int64, types.complex64[:, ::1]),
 }
 

@@ -237,7 +237,8 @@ def cmd_process(args) -> int:
         if out.exists():
             raise UsageError(f"{out}: exists; choose another --out")
         calibration = load_calibration(args.calibration) if args.calibration else None
-        counts = process_recording(Path(args.from_file), out, args.iq, calibration=calibration)
+        settings = dict(_setting(s) for s in args.set or [])
+        counts = process_recording(Path(args.from_file), out, args.iq, calibration=calibration, settings=settings)
         problems = ", ".join(f"{k} {v}" for k, v in counts.items() if k not in ("volumes", "localizations"))
         print(f"{out}: {counts['volumes']} volumes processed, {counts['localizations']} localizations from {args.from_file}{'; ' + problems if problems else ''}")
         return 0
@@ -246,8 +247,8 @@ def cmd_process(args) -> int:
 
     if not (args.session or args.config):
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
-    if args.calibration:
-        raise UsageError("process --calibration: offline only (with --from); a live session's calibration is its config's [calibration]")
+    if args.calibration or args.set:
+        raise UsageError(f"process {'--calibration' if args.calibration else '--set'}: offline only (with --from); a live session's settings are its config's")
     cfg = load_config(args.config) if args.config else None
     run = args.run_id
     lower_node(args.nice)
@@ -272,6 +273,13 @@ def cmd_process(args) -> int:
     c = node.counters
     print(f"processing {cfg.name}: {c.processed} of {c.assembled} volumes processed, {c.skipped} skipped, {c.localizations} localizations")
     return 0
+
+
+def _setting(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise UsageError(f"--set {text}: expected TABLE.KEY=VALUE, e.g. processing.transmit_model=plane")
+    return key.strip(), value.strip()
 
 
 def cmd_calibrate(args) -> int:
@@ -466,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="offline: the MCAP file of the results (with the raw data)")
     s.add_argument("--iq", action="store_true", help="also publish/write the IQ volumes")
     s.add_argument("--calibration", metavar="CAL.toml", help="offline: the localizer's calibration (ulaop calibrate), instead of the recorded config's")
+    s.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE", help="offline: a processing.* or calibration.* key other than the recorded config's (a TOML value), repeatable, e.g. processing.transmit_model=plane")
     s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
     s.add_argument("--config", help="live: " + CONFIG_HELP)
     _endpoints(s)

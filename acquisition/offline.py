@@ -1,5 +1,5 @@
-"""``ulaop process --from IN.mcap --out OUT.mcap [--iq]``: every volume of a recording
-through the processing pipeline, as fast as possible.
+"""``ulaop process --from IN.mcap --out OUT.mcap [--iq] [--set processing.KEY=VALUE]``:
+every volume of a recording through the processing pipeline, as fast as possible.
 
 The input's frames are copied verbatim (same keys, times and bytes) except earlier
 processing results (``volume``, ``motion``, ``loc``), which are replaced; each volume whose
@@ -14,11 +14,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import tomllib
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from acquisition import messages
+from acquisition.config import ConfigError, SessionConfig
 from acquisition.messages import Sequencer, common_header
 from acquisition.pipeline import Pipeline
 from acquisition.progress import Progress
@@ -37,12 +39,35 @@ from recordings.viz import write_views
 OFFLINE_MAX_PENDING = 256
 
 
-def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str | None = None, calibration: Calibration | None = None) -> dict[str, int]:
+REPROCESSING_TABLES = ("processing", "calibration")  # what ``--set`` may change: the acquisition is what it was
+
+
+def reprocessing_config(cfg: SessionConfig, settings: dict[str, str], source: str = "--set") -> SessionConfig:
+    """``cfg`` with ``{"processing.KEY": "VALUE", ...}`` set (VALUE a TOML value, or a bare
+    word for a string) and validated as any config: a wrong key or value is a ConfigError
+    that names it."""
+    data = cfg.to_dict()
+    for key, text in settings.items():
+        table, _, name = key.partition(".")
+        if table not in REPROCESSING_TABLES or not name:
+            raise ConfigError(key, f"only {' and '.join(t + '.KEY' for t in REPROCESSING_TABLES)} can be set when reprocessing", source)
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        data.setdefault(table, {})[name] = value
+    return SessionConfig.from_dict(data, source)
+
+
+def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str | None = None, calibration: Calibration | None = None, settings: dict[str, str] | None = None) -> dict[str, int]:
     """Returns counts: volumes processed, localizations, sync problems by code.
-    ``calibration`` replaces the recorded config's (and is recorded with the results)."""
+    ``calibration`` replaces the recorded config's, ``settings`` its processing keys
+    (:func:`reprocessing_config`); the results record the config used."""
     cfg = recorded_config(src)
     if calibration is not None:
         cfg = dataclasses.replace(cfg, calibration=calibration)
+    if settings:
+        cfg = reprocessing_config(cfg, settings)
     s = cfg.name
     pipeline = Pipeline(cfg, backend)
     sync = Synchronizer(cfg.units, OFFLINE_MAX_PENDING)

@@ -215,7 +215,7 @@ class TransmitModel(StrEnum):
 
 
 ARRIVAL_WINDOW_S = 8e-7  # |E|^2 is weighed over n . r / c +- this (paper probe: its peak lies within 0.25 us)
-ARRIVAL_POINTS = 33  # 50 ns apart, a seventh of sigma_tx
+ARRIVAL_POINTS = 17  # 100 ns apart: |E|^2 of one arrival is sigma_tx / sqrt 2 = 240 ns wide
 
 
 def finite_aperture_transmit(
@@ -263,52 +263,57 @@ def finite_aperture_transmit(
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def _arrival(pts, n, el, inv_c, f0, sigma, kw2, window, n_points, delay, ratio):
-    n_el = el.shape[0]
+    n_el, n_tx = el.shape[0], n.shape[0]
     step = 2.0 * window / (n_points - 1)
     inv_s2 = 1.0 / (sigma * sigma)
     decay = math.exp(-step * step * inv_s2)  # the Gaussian's ratio between grid steps changes by this
-    for job in nb.prange(pts.shape[0] * n.shape[0]):
-        p = job // n.shape[0]
-        i = job - p * n.shape[0]
-        t_pw = (n[i, 0] * pts[p, 0] + n[i, 1] * pts[p, 1] + n[i, 2] * pts[p, 2]) * inv_c
-        te = np.empty(n_el)
-        ar = np.empty(n_el)
-        ai = np.empty(n_el)
-        grid_re = np.zeros(n_points)
-        grid_im = np.zeros(n_points)
+    for p in nb.prange(pts.shape[0]):
+        path = np.empty(n_el)  # |r - p_e| / c, and the element's gain towards r: the same for every transmit
+        gain = np.empty(n_el)
         for e in range(n_el):
             dx, dy, dz = pts[p, 0] - el[e, 0], pts[p, 1] - el[e, 1], pts[p, 2] - el[e, 2]
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
             cos_t = max(dz / r, 0.0)
             x2 = kw2 * (1.0 - cos_t * cos_t)
             sinc = 1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880))))
-            te[e] = (n[i, 0] * el[e, 0] + n[i, 1] * el[e, 1] + n[i, 2] * el[e, 2] + r) * inv_c - t_pw  # behind the ideal arrival
-            cos_p, sin_p = cis_turns(f0 * te[e])
-            g = cos_t * sinc / r
-            ar[e] = g * cos_p  # g exp(-j 2 pi f0 t_e), less the ideal wave's phase
-            ai[e] = -g * sin_p
-            u = -window - te[e]  # the grid's Gaussian by recurrence: two exponentials per element
-            w = math.exp(-0.5 * u * u * inv_s2)
-            q = math.exp(-(2.0 * u * step + step * step) * 0.5 * inv_s2)
+            path[e] = r * inv_c
+            gain[e] = cos_t * sinc / r
+        te = np.empty(n_el)
+        ar = np.empty(n_el)
+        ai = np.empty(n_el)
+        grid_re = np.empty(n_points)
+        grid_im = np.empty(n_points)
+        for i in range(n_tx):
+            t_pw = (n[i, 0] * pts[p, 0] + n[i, 1] * pts[p, 1] + n[i, 2] * pts[p, 2]) * inv_c
+            grid_re[:] = 0.0
+            grid_im[:] = 0.0
+            for e in range(n_el):
+                te[e] = (n[i, 0] * el[e, 0] + n[i, 1] * el[e, 1] + n[i, 2] * el[e, 2]) * inv_c + path[e] - t_pw  # behind the ideal arrival
+                cos_p, sin_p = cis_turns(f0 * te[e])
+                ar[e] = gain[e] * cos_p  # g exp(-j 2 pi f0 t_e), less the ideal wave's phase
+                ai[e] = -gain[e] * sin_p
+                u = -window - te[e]  # the grid's Gaussian by recurrence: two exponentials per element
+                w = math.exp(-0.5 * u * u * inv_s2)
+                q = math.exp(-(2.0 * u * step + step * step) * 0.5 * inv_s2)
+                for k in range(n_points):
+                    grid_re[k] += ar[e] * w
+                    grid_im[k] += ai[e] * w
+                    w *= q
+                    q *= decay
+            energy = moment = 0.0
             for k in range(n_points):
-                grid_re[k] += ar[e] * w
-                grid_im[k] += ai[e] * w
-                w *= q
-                q *= decay
-        energy = moment = 0.0
-        for k in range(n_points):
-            m = grid_re[k] * grid_re[k] + grid_im[k] * grid_im[k]
-            energy += m
-            moment += m * (-window + k * step)
-        t = moment / energy if energy > 0.0 else 0.0
-        er = ei = 0.0
-        for e in range(n_el):
-            u = t - te[e]
-            w = math.exp(-0.5 * u * u * inv_s2)
-            er += ar[e] * w
-            ei += ai[e] * w
-        delay[p, i] = t
-        ratio[p, i] = complex(er, ei)
+                m = grid_re[k] * grid_re[k] + grid_im[k] * grid_im[k]
+                energy += m
+                moment += m * (-window + k * step)
+            t = moment / energy if energy > 0.0 else 0.0
+            er = ei = 0.0
+            for e in range(n_el):
+                u = t - te[e]
+                w = math.exp(-0.5 * u * u * inv_s2)
+                er += ar[e] * w
+                ei += ai[e] * w
+            delay[p, i] = t
+            ratio[p, i] = complex(er, ei)
 
 
 @dataclass(frozen=True)

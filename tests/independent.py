@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
+import json
 
 import numpy as np
 
@@ -139,3 +141,75 @@ def must_transmit_field(physics: SessionPhysics, points_m: np.ndarray, window_s:
             peak = int(np.argmax(np.abs(analytic)))
             out[k, i] = analytic[peak] * np.exp(-2j * np.pi * g.carrier_hz * (t[peak] - shift[i] - ideal))  # the carrier at the ideal arrival
     return out
+
+
+def independent_physics(cfg, cls: type[IndependentPhysics] | None = None, **extra) -> IndependentPhysics:
+    """The session's physics of ``cfg`` (acquisition.simulation.session_physics), with
+    SIMUS3's channel data (``cls``: IndependentPhysics or HybridPhysics)."""
+    from acquisition.simulation import session_physics
+
+    base = session_physics(cfg)
+    return (cls or IndependentPhysics)(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)}, **extra)
+
+
+@dataclasses.dataclass(frozen=True)
+class HybridPhysics(IndependentPhysics):
+    """The bubbles' echoes by SIMUS3 (linear points, as bright against the tissue as our
+    simulator's bubbles: ``bubble_gain_db`` above a unit scatterer), the tissue around
+    them by our simulator. SIMUS3 would take about ten minutes a volume for the paper's
+    37 thousand tissue scatterers; the bubbles are what is localized."""
+
+    def render_float(self, volume: int) -> np.ndarray:
+        from processing.transforms import apply_pose, invert_pose
+
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SessionPhysics)}
+        tissue = SessionPhysics(**{**fields, "sim": dataclasses.replace(self.sim, scene="speckle")}).render_float(volume)
+        bubbles, _, _ = self.bubbles(volume)
+        if len(bubbles) == 0:
+            return tissue
+        pos = apply_pose(invert_pose(self.poses[volume]), bubbles)
+        return tissue + self.bubble_scale * must_rf(self, pos, np.ones(len(pos)), self.attenuation_db_cm_mhz)
+
+    @property
+    def bubble_scale(self) -> float:
+        """SIMUS3's RF to ours: a unit point at the field's centre peaks alike in both, times the bubbles' gain."""
+        return self._unit_ratio * 10 ** (self.sim.bubble_gain_db / 20.0)
+
+    @functools.cached_property
+    def _unit_ratio(self) -> float:
+        centre = self.field_centre_m[None]
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SessionPhysics)}
+        ours = SessionPhysics(**{**fields, "sim": dataclasses.replace(self.sim, scene="points", points_m=(tuple(centre[0]),))})
+        return float(np.abs(ours.render_float(0)).max() / np.abs(must_rf(self, centre, [1.0], self.attenuation_db_cm_mhz)).max())
+
+
+def rerender_recording(src, dst, cls: type[IndependentPhysics] | None = None, progress=None) -> int:
+    """A copy of recording ``src`` whose channel data SIMUS3 computed (``cls``) for its own
+    config's scene, motion and bubbles; every other frame (config, truth, events) as it
+    was. Returns the rf frames replaced."""
+    from acquisition.recorded import recorded_config
+    from recordings import frame
+    from recordings.mcap_io import FrameWriter, iter_frames, read_metadata
+    from recordings.replay import frame_messages
+
+    cfg = recorded_config(src)
+    physics = independent_physics(cfg, cls)
+    meta = read_metadata(src)
+    rendered: dict[int, dict[str, np.ndarray]] = {}
+    replaced = 0
+    with FrameWriter(dst, compression=cfg.recording.compression, software_version=f"{meta.get('software_version', 'unknown')}+simus3") as out:
+        out.set_session(json.dumps(cfg.to_dict()))
+        for m in frame_messages(iter_frames(src)):
+            data = m.data
+            f = frame.decode(data, verify_crc=False)
+            if f.kind == "rf":
+                volume = int(f.header["volume"])
+                if volume not in rendered:
+                    rendered = {volume: physics.render(volume % physics.volumes)}
+                    if progress:
+                        progress(volume)
+                header = {k: v for k, v in f.header.items() if k not in ("dtype", "shape")}
+                data = frame.encode(header, rendered[volume][f.header["unit"]])
+                replaced += 1
+            out.write_frame(m.topic, data, m.log_time_ns, m.publish_time_ns)
+    return replaced

@@ -474,7 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="offline: the MCAP file of the results (with the raw data)")
     s.add_argument("--iq", action="store_true", help="also publish/write the IQ volumes")
     s.add_argument("--calibration", metavar="CAL.toml", help="offline: the localizer's calibration (ulaop calibrate), instead of the recorded config's")
-    s.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE", help="offline: a processing.* or calibration.* key other than the recorded config's (a TOML value), repeatable, e.g. processing.transmit_model=plane")
+    s.add_argument(
+        "--set",
+        action="append",
+        metavar="TABLE.KEY=VALUE",
+        help="offline: a processing.* or calibration.* key other than the recorded config's (a TOML value), repeatable, e.g. processing.transmit_model=plane",
+    )
     s.add_argument("--session", help="live: the session to process (its config is asked of the session)")
     s.add_argument("--config", help="live: " + CONFIG_HELP)
     _endpoints(s)

@@ -216,6 +216,8 @@ class TransmitModel(StrEnum):
 
 ARRIVAL_WINDOW_S = 8e-7  # |E|^2 is weighed over n . r / c +- this (paper probe: its peak lies within 0.25 us)
 ARRIVAL_POINTS = 17  # 100 ns apart: |E|^2 of one arrival is sigma_tx / sqrt 2 = 240 ns wide
+ARRIVAL_BIN_S = 2e-8  # the elements' arrivals are binned this finely (linearly: the envelope errs by (bin / sigma)^2 / 8 = 4e-4)
+ARRIVAL_REACH_SIGMAS = 3.5  # an arrival counts where its Gaussian is above exp(-3.5^2 / 2) = 2e-3
 
 
 def finite_aperture_transmit(
@@ -257,16 +259,25 @@ def finite_aperture_transmit(
     delay, ratio = np.empty((len(pts), len(n))), np.empty((len(pts), len(n)), np.complex128)
     kw2 = (np.pi * element_width_m / wavelength) ** 2
     sigma = pulse_sigma_s(center_frequency_hz, cycles)
-    _arrival(pts, n, el, 1.0 / sound_speed_m_s, center_frequency_hz, sigma, kw2, ARRIVAL_WINDOW_S, ARRIVAL_POINTS, delay, ratio)
+    reach = int(np.ceil(ARRIVAL_REACH_SIGMAS * sigma / ARRIVAL_BIN_S))
+    gaussian = np.exp(-0.5 * (np.arange(-reach, reach + 1) * ARRIVAL_BIN_S / sigma) ** 2)
+    step = int(round(2 * ARRIVAL_WINDOW_S / (ARRIVAL_POINTS - 1) / ARRIVAL_BIN_S))
+    _arrival(pts, n, el, 1.0 / sound_speed_m_s, center_frequency_hz, kw2, ARRIVAL_BIN_S, step, ARRIVAL_POINTS, gaussian, delay, ratio)
     return delay, ratio / (-1j * wavelength * len(el) / (np.pi * radius**2))
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def _arrival(pts, n, el, inv_c, f0, sigma, kw2, window, n_points, delay, ratio):
+def _arrival(pts, n, el, inv_c, f0, kw2, bin_s, step, n_points, gaussian, delay, ratio):
+    """Each element's arrival is an impulse g_e exp(-j 2 pi f0 t_e), spread linearly onto
+    the two nearest of a fine lattice of bins (``bin_s``) around the ideal arrival; E(t) is
+    that histogram convolved with the envelope (``gaussian``, on the same lattice), read
+    at ``n_points`` lattice points ``step`` bins apart for the centroid and at the
+    centroid's two neighbours, linearly, for the amplitude."""
     n_el, n_tx = el.shape[0], n.shape[0]
-    step = 2.0 * window / (n_points - 1)
-    inv_s2 = 1.0 / (sigma * sigma)
-    decay = math.exp(-step * step * inv_s2)  # the Gaussian's ratio between grid steps changes by this
+    reach = (gaussian.shape[0] - 1) // 2
+    half = (n_points - 1) // 2 * step  # the evaluation window, in bins from the ideal arrival
+    n_bins = 2 * (half + reach) + 2
+    origin = half + reach  # the bin of the ideal arrival
     for p in nb.prange(pts.shape[0]):
         path = np.empty(n_el)  # |r - p_e| / c, and the element's gain towards r: the same for every transmit
         gain = np.empty(n_el)
@@ -278,42 +289,48 @@ def _arrival(pts, n, el, inv_c, f0, sigma, kw2, window, n_points, delay, ratio):
             sinc = 1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880))))
             path[e] = r * inv_c
             gain[e] = cos_t * sinc / r
-        te = np.empty(n_el)
-        ar = np.empty(n_el)
-        ai = np.empty(n_el)
-        grid_re = np.empty(n_points)
-        grid_im = np.empty(n_points)
+        h_re = np.empty(n_bins)
+        h_im = np.empty(n_bins)
         for i in range(n_tx):
             t_pw = (n[i, 0] * pts[p, 0] + n[i, 1] * pts[p, 1] + n[i, 2] * pts[p, 2]) * inv_c
-            grid_re[:] = 0.0
-            grid_im[:] = 0.0
+            h_re[:] = 0.0
+            h_im[:] = 0.0
             for e in range(n_el):
-                te[e] = (n[i, 0] * el[e, 0] + n[i, 1] * el[e, 1] + n[i, 2] * el[e, 2]) * inv_c + path[e] - t_pw  # behind the ideal arrival
-                cos_p, sin_p = cis_turns(f0 * te[e])
-                ar[e] = gain[e] * cos_p  # g exp(-j 2 pi f0 t_e), less the ideal wave's phase
-                ai[e] = -gain[e] * sin_p
-                u = -window - te[e]  # the grid's Gaussian by recurrence: two exponentials per element
-                w = math.exp(-0.5 * u * u * inv_s2)
-                q = math.exp(-(2.0 * u * step + step * step) * 0.5 * inv_s2)
-                for k in range(n_points):
-                    grid_re[k] += ar[e] * w
-                    grid_im[k] += ai[e] * w
-                    w *= q
-                    q *= decay
+                te = (n[i, 0] * el[e, 0] + n[i, 1] * el[e, 1] + n[i, 2] * el[e, 2]) * inv_c + path[e] - t_pw  # behind the ideal arrival
+                u = te / bin_s + origin
+                k = int(math.floor(u))
+                if k < 0 or k >= n_bins - 1:
+                    continue  # beyond the window's reach
+                cos_p, sin_p = cis_turns(f0 * te)
+                a_re, a_im = gain[e] * cos_p, -gain[e] * sin_p  # g exp(-j 2 pi f0 t_e), less the ideal wave's phase
+                f = u - k
+                h_re[k] += (1.0 - f) * a_re
+                h_im[k] += (1.0 - f) * a_im
+                h_re[k + 1] += f * a_re
+                h_im[k + 1] += f * a_im
             energy = moment = 0.0
-            for k in range(n_points):
-                m = grid_re[k] * grid_re[k] + grid_im[k] * grid_im[k]
+            for j in range(n_points):
+                c = origin - half + j * step
+                er = ei = 0.0
+                for d in range(-reach, reach + 1):
+                    er += h_re[c + d] * gaussian[reach - d]
+                    ei += h_im[c + d] * gaussian[reach - d]
+                m = er * er + ei * ei
                 energy += m
-                moment += m * (-window + k * step)
-            t = moment / energy if energy > 0.0 else 0.0
+                moment += m * (c - origin)
+            t_bins = moment / energy if energy > 0.0 else 0.0
+            c0 = int(math.floor(t_bins)) + origin
+            f = t_bins + origin - c0
             er = ei = 0.0
-            for e in range(n_el):
-                u = t - te[e]
-                w = math.exp(-0.5 * u * u * inv_s2)
-                er += ar[e] * w
-                ei += ai[e] * w
-            delay[p, i] = t
+            for d in range(-reach, reach + 1):  # E at the centroid, between its two lattice neighbours
+                wd = (1.0 - f) * gaussian[reach - d] + f * gaussian[reach - d + 1] if d > -reach else (1.0 - f) * gaussian[reach - d]
+                er += h_re[c0 + d] * wd
+                ei += h_im[c0 + d] * wd
+            delay[p, i] = t_bins * bin_s
             ratio[p, i] = complex(er, ei)
+
+
+FIELD_TABLE_SPACING_M = (2.5e-4, 2.5e-4, 5.0e-4)  # a table's spacing: its phase within ~0.05 turns where the wave is strong
 
 
 @dataclass(frozen=True)

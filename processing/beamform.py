@@ -42,6 +42,7 @@ from processing.backends import ComputeBackend, resolve_backend
 from processing.fastmath import cis_turns
 
 DEFAULT_F_NUMBER = 1.0
+EXACT_TIMING_VOXELS = 200_000  # the finite aperture's transmit timing computed per voxel up to this grid size, from a table beyond
 DEFAULT_DECIMATION = 4  # IQ at fs/4: 3.9 MHz holds the 3-cycle pulse's envelope (sigma_f 0.33 MHz) with margin
 
 
@@ -238,9 +239,16 @@ class TransmitTiming:
     def finite_aperture(
         cls, grid: VolumeGrid, directions: np.ndarray, element_pos_m: np.ndarray, sound_speed_m_s: float, center_frequency_hz: float, cycles: float, element_width_m: float
     ) -> TransmitTiming:
-        """The field of the array's own elements at each voxel (:func:`processing.acoustics.finite_aperture_transmit`)."""
+        """The field of the array's own elements at each voxel (:func:`processing.acoustics.finite_aperture_transmit`):
+        computed for each of up to EXACT_TIMING_VOXELS voxels (about 1.5 s a 100 thousand
+        on 2 cores), read off a table (``acoustics.FIELD_TABLE_SPACING_M``) for larger grids."""
         points = np.stack(np.meshgrid(*grid.axes(), indexing="ij"), axis=-1).reshape(-1, 3)
-        delay, ratio = acoustics.finite_aperture_transmit(points, directions, element_pos_m, sound_speed_m_s, center_frequency_hz, cycles, element_width_m)
+        args = (directions, element_pos_m, sound_speed_m_s, center_frequency_hz, cycles, element_width_m)
+        if len(points) <= EXACT_TIMING_VOXELS:
+            delay, ratio = acoustics.finite_aperture_transmit(points, *args)
+        else:
+            box = tuple((float(a[0]), float(a[-1])) for a in grid.axes())
+            delay, ratio = acoustics.TransmitField.over(box, acoustics.FIELD_TABLE_SPACING_M, *args).at(points)
         on_grid = lambda a: np.ascontiguousarray(a.T.reshape(len(directions), *grid.shape), np.float32)  # noqa: E731
         return cls(on_grid(delay), on_grid(-np.angle(ratio) / (2.0 * np.pi)))
 

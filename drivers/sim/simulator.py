@@ -25,7 +25,6 @@ HEADROOM = 0.5  # volume 0's peak sits at half of full scale: later volumes may 
 BUBBLE_SOLVE_RATE_HZ = 500e6  # Marmottant integration output rate (32 points per 7.8 MHz period)
 BUBBLE_RING_S = 4e-6  # the echo is followed this long after the pulse (ring-down)
 WIRE_DEPTH_FRACTION = 0.5  # the wire sits in the middle of the depth window
-FIELD_TABLE_SPACING_M = (2.5e-4, 2.5e-4, 5.0e-4)  # the transmit field's table for many scatterers (speckle)
 FIELD_EXACT_POINTS = 256  # up to this many scatterers (points, bubbles) get the field computed exactly
 
 
@@ -166,10 +165,10 @@ class SessionPhysics:
     @cached_property
     def transmit_table(self) -> acoustics.TransmitField:
         """The transmit field over the receive box and as far as the probe moves around it."""
-        g, margin = self.geometry, self.sim.motion_peak_m + FIELD_TABLE_SPACING_M[0]
+        g, margin = self.geometry, self.sim.motion_peak_m + acoustics.FIELD_TABLE_SPACING_M[0]
         half = self.half_width_m + margin
         box = ((-half, half), (-half, half), (max(self.depth_m[0] - margin, 1e-4), self.depth_m[1] + margin))
-        return acoustics.TransmitField.over(box, FIELD_TABLE_SPACING_M, g.directions, g.element_pos_m, g.sound_speed_m_s, g.carrier_hz, self.sequence.pulse_cycles, g.element_width_m)
+        return acoustics.TransmitField.over(box, acoustics.FIELD_TABLE_SPACING_M, g.directions, g.element_pos_m, g.sound_speed_m_s, g.carrier_hz, self.sequence.pulse_cycles, g.element_width_m)
 
     @cached_property
     def scale(self) -> tuple[float, float]:

@@ -1,6 +1,6 @@
 """The localizer on two physics: our simulator and SIMUS3 (PyMUST), which we did not write.
 
-    python tests/bench/independent_accuracy.py [--f-number F] [--tx-apodization]
+    python tests/bench/independent_accuracy.py [--f-number F]
 
 Linear point targets in water (the phantom config's probe, sequence, grid and box, SNR
 40 dB), rendered by each physics, beamformed and localized raw by the pipeline
@@ -13,9 +13,10 @@ Linear point targets in water (the phantom config's probe, sequence, grid and bo
 - 12 check points over the paper's processing box, three at a time, 5 mm apart, none
   of them a calibration point.
 
-For each physics and calibration it prints the check points' mean absolute error per axis
-and their largest 3-D error [um], and the fits' leave-one-out residuals: the table of
-docs/results.md ("The localizer on independent physics").
+For each transmit model of the beamformer (the finite aperture's, and the ideal plane
+wave's: the code before), physics and calibration it prints the check points' mean
+absolute error per axis and their largest 3-D error [um], and the fits' leave-one-out
+residuals: the table of docs/results.md ("The localizer on independent physics").
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from acquisition.pipeline import Pipeline  # noqa: E402
 from acquisition.report import pair  # noqa: E402
 from acquisition.simulation import session_physics  # noqa: E402
 from drivers.sim.simulator import SessionPhysics  # noqa: E402
+from processing.acoustics import TransmitModel  # noqa: E402
 from processing.calibration import RAW, Calibration, fit_calibration  # noqa: E402
 from tests.independent import IndependentPhysics  # noqa: E402
 
@@ -99,28 +101,29 @@ def main() -> int:
     cfg = load_config(REPO / "acquisition/configs/phantom.toml")
     if args.f_number is not None:
         cfg = dataclasses.replace(cfg, processing=dataclasses.replace(cfg.processing, f_number=args.f_number))
-    pipeline = Pipeline(cfg)
     phantom = [[tuple(v * 1e3 for v in p) for p in cfg.sim.points_m]]
     shipped = dataclasses.replace(shipped_calibration(), echo_delay_s=0.0)  # linear points: no agent delay
     rows = []
-    for kind in ("own", "simus3"):
+    for model, kind in itertools.product(TransmitModel, ("own", "simus3")):
+        pipeline = Pipeline(dataclasses.replace(cfg, processing=dataclasses.replace(cfg.processing, transmit_model=model)))
         t = time.perf_counter()
         check = raw_estimates(pipeline, kind, CHECK_SETS)
         ph = raw_estimates(pipeline, kind, phantom)
         grid = raw_estimates(pipeline, kind, grid_sets())
-        print(f"{kind}: rendered and localized {len(check[0]) + len(ph[0]) + len(grid[0])} targets in {time.perf_counter() - t:.0f} s", flush=True)
+        print(f"{model}, {kind}: rendered and localized {len(check[0]) + len(ph[0]) + len(grid[0])} targets in {time.perf_counter() - t:.0f} s", flush=True)
         bias = (check[0] - check[1]).mean(axis=0) * 1e6
         print(f"  raw check-point bias x / y / z: {bias[0]:.1f} / {bias[1]:.1f} / {bias[2]:.1f} um (z: the onset)")
-        rows.append((kind, "shipped (own phantom)", *errors_um(shipped, *check)))
-        rows.append((kind, "its own phantom, offset and scales", *errors_um(fit_calibration(*ph).calibration, *check)))
-        rows.append((kind, "its own 27-point grid, offset and scales", *errors_um(fit_calibration(*grid).calibration, *check)))
+        if model == TransmitModel.APERTURE:
+            rows.append((model, kind, "shipped (own phantom)", *errors_um(shipped, *check)))
+        rows.append((model, kind, "its own phantom, offset and scales", *errors_um(fit_calibration(*ph).calibration, *check)))
+        rows.append((model, kind, "its own 27-point grid, offset and scales", *errors_um(fit_calibration(*grid).calibration, *check)))
         for degree in (1, 2):
             fit = fit_calibration(*grid, degree=degree)
             loo = np.sqrt(np.mean(fit.loo_residual_m**2, axis=0)) * 1e6
-            rows.append((kind, f"its own 27-point grid, degree-{degree} correction (leave-one-out RMS {loo[0]:.1f} / {loo[1]:.1f} / {loo[2]:.1f})", *errors_um(fit.calibration, *check)))
-    print("\n| physics | calibration | mean abs error x / y / z [um] | max 3-D [um] |\n|---|---|---|---|")
-    for kind, name, mean, worst in rows:
-        print(f"| {kind} | {name} | {mean[0]:.1f} / {mean[1]:.1f} / {mean[2]:.1f} | {worst:.1f} |")
+            rows.append((model, kind, f"its own 27-point grid, degree-{degree} correction (leave-one-out RMS {loo[0]:.1f} / {loo[1]:.1f} / {loo[2]:.1f})", *errors_um(fit.calibration, *check)))
+    print("\n| transmit model | physics | calibration | mean abs error x / y / z [um] | max 3-D [um] |\n|---|---|---|---|---|")
+    for model, kind, name, mean, worst in rows:
+        print(f"| {model} | {kind} | {name} | {mean[0]:.1f} / {mean[1]:.1f} / {mean[2]:.1f} | {worst:.1f} |")
     return 0
 
 

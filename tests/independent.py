@@ -162,8 +162,7 @@ class HybridPhysics(IndependentPhysics):
     def render_float(self, volume: int) -> np.ndarray:
         from processing.transforms import apply_pose, invert_pose
 
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SessionPhysics)}
-        tissue = SessionPhysics(**{**fields, "sim": dataclasses.replace(self.sim, scene="speckle")}).render_float(volume)
+        tissue = self._tissue.render_float(volume)
         bubbles, _, _ = self.bubbles(volume)
         if len(bubbles) == 0:
             return tissue
@@ -176,11 +175,19 @@ class HybridPhysics(IndependentPhysics):
         return self._unit_ratio * 10 ** (self.sim.bubble_gain_db / 20.0)
 
     @functools.cached_property
+    def _tissue(self) -> SessionPhysics:
+        """Our simulator's session of the same tissue, motion and seed, without bubbles."""
+        return self._ours(scene="speckle")
+
+    @functools.cached_property
     def _unit_ratio(self) -> float:
         centre = self.field_centre_m[None]
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SessionPhysics)}
-        ours = SessionPhysics(**{**fields, "sim": dataclasses.replace(self.sim, scene="points", points_m=(tuple(centre[0]),))})
+        ours = self._ours(scene="points", points_m=(tuple(centre[0]),))
         return float(np.abs(ours.render_float(0)).max() / np.abs(must_rf(self, centre, [1.0], self.attenuation_db_cm_mhz)).max())
+
+    def _ours(self, **sim) -> SessionPhysics:
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SessionPhysics)}
+        return SessionPhysics(**{**fields, "sim": dataclasses.replace(self.sim, **sim)})
 
 
 def rerender_recording(src, dst, cls: type[IndependentPhysics] | None = None, progress=None) -> int:

@@ -5,6 +5,8 @@ calibrate` on a recorded point phantom whose pulse differs from the shipped cali
 from __future__ import annotations
 
 import dataclasses
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +16,7 @@ from acquisition.pipeline import Pipeline
 from acquisition.report import pair
 from acquisition.simulation import session_physics
 from processing.calibration import Calibration, CalibrationRefused, fit_calibration
-from tests.nodes import free_endpoint, session_config, ulaop
+from tests.nodes import REPO, free_endpoint, session_config, session_name, ulaop
 
 # other points than the phantom's, 5 mm apart, inside its box
 CHECK_POINTS = [(-1.5e-3, 0.5e-3, 12.5e-3), (2.0e-3, -1.0e-3, 16.0e-3), (-2.5e-3, 1.5e-3, 17.5e-3)]
@@ -44,11 +46,22 @@ def points_error_um(cfg, calibration: Calibration) -> np.ndarray:
     return d * 1e6
 
 
-def test_a_phantom_recorded_with_another_pulse_calibrates_that_pulse(tmp_path, env, session):
-    config = session_config(tmp_path, session, "phantom", edits={"pulse_cycles = 3": "pulse_cycles = 2", "volumes = 4": "volumes = 1"})
-    rec, cal = tmp_path / "phantom.mcap", tmp_path / "cal.toml"
+@pytest.fixture(scope="module")
+def two_cycle_phantom(tmp_path_factory) -> tuple[Path, Path, dict]:
+    """The shipped phantom with a two-cycle pulse, one volume, acquired once for this
+    module: (its config, its recording, the nodes' environment)."""
+    directory = tmp_path_factory.mktemp("two-cycle")
+    env = {**os.environ, "ULAOP_CACHE": str(directory / "cache"), "PYTHONPATH": str(REPO)}
+    config = session_config(directory, session_name("test_calibration::two_cycle_phantom"), "phantom", edits={"pulse_cycles = 3": "pulse_cycles = 2", "volumes = 4": "volumes = 1"})
+    rec = directory / "phantom.mcap"
     p = ulaop("acquire", str(config), "--out", str(rec), "--listen", free_endpoint(), env=env)
     assert p.wait(timeout=180) == 0, p.stderr
+    return config, rec, env
+
+
+def test_a_phantom_recorded_with_another_pulse_calibrates_that_pulse(tmp_path, session, two_cycle_phantom):
+    config, rec, env = two_cycle_phantom
+    cal = tmp_path / "cal.toml"
     p = ulaop("calibrate", str(rec), "--out", str(cal), env=env)
     assert p.wait(timeout=180) == 0, p.stderr
     assert "5 of 5 targets in 1 volumes" in p.stdout
@@ -61,6 +74,14 @@ def test_a_phantom_recorded_with_another_pulse_calibrates_that_pulse(tmp_path, e
     three_cycles = load_config(session_config(tmp_path, session, "phantom", filename="three.toml"))
     assert np.all(points_error_um(three_cycles, shipped) < 10.0)
     assert np.all(points_error_um(two_cycles, shipped) > 50.0)  # and the shipped one would not do for it
+
+
+def test_calibrate_refuses_a_correction_its_phantom_cannot_support(tmp_path, two_cycle_phantom):
+    _, rec, env = two_cycle_phantom
+    p = ulaop("calibrate", str(rec), "--out", str(tmp_path / "cal.toml"), "--degree", "2", env=env)
+    assert p.wait(timeout=180) == 2
+    assert "--degree" in p.stderr and "needs >= 20 phantom points, got 5" in p.stderr and "phantom.mcap" in p.stderr
+    assert not (tmp_path / "cal.toml").exists()
 
 
 def test_calibrate_says_what_is_wrong_with_its_input(tmp_path, env):
@@ -147,14 +168,3 @@ def test_a_calibration_file_with_a_correction_round_trips_and_a_wrong_one_names_
     path.write_text(path.read_text().replace("correction_degree = 2", "correction_degree = 1"))
     with pytest.raises(ConfigError, match=r"correction_x_m.*4 coefficients for correction_degree 1, got 10"):
         load_calibration(path)
-
-
-def test_calibrate_refuses_a_correction_its_phantom_cannot_support(tmp_path, env, session):
-    config = session_config(tmp_path, session, "phantom", edits={"volumes = 4": "volumes = 1"})
-    rec = tmp_path / "phantom.mcap"
-    p = ulaop("acquire", str(config), "--out", str(rec), "--listen", free_endpoint(), env=env)
-    assert p.wait(timeout=180) == 0, p.stderr
-    p = ulaop("calibrate", str(rec), "--out", str(tmp_path / "cal.toml"), "--degree", "2", env=env)
-    assert p.wait(timeout=180) == 2
-    assert "--degree" in p.stderr and "needs >= 20 phantom points, got 5" in p.stderr and "phantom.mcap" in p.stderr
-    assert not (tmp_path / "cal.toml").exists()

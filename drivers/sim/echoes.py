@@ -7,7 +7,7 @@ carrier phase ``exp(-j 2 pi f0 (n_i.r/c + |r - p_e|/c))``, where w is the echo w
 directivity (soft-baffle piston), 1/|r - p_e| the spherical spreading of the echo, and
 (d_i, R_i) the transmit field of the finite aperture at r
 (:func:`processing.acoustics.finite_aperture_transmit`): its envelope's delay behind the
-ideal plane wave and its complex amplitude against it (1 and 0 for the ideal wave, the
+ideal plane wave and its complex amplitude against it (0 and 1 for the ideal wave, the
 SPEC section 3 timing).
 
 Everything is summed on the complex envelope around the carrier f0, so the RF is

@@ -24,6 +24,7 @@ run in parallel, each on a core.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
         print(f"{label}:", flush=True)
         ulaop("acquire", str(cfg_path), "--out", str(rec))
         sources.append((label, rec, out / f"{name}-simus3.mcap"))
-    with ProcessPoolExecutor(len(sources)) as pool:
+    with ProcessPoolExecutor(len(sources), mp_context=multiprocessing.get_context("spawn")) as pool:  # not fork: numba's OpenMP threads are running
         for line in pool.map(rerender, [s[1] for s in sources], [s[2] for s in sources], [True] * len(sources)):
             print(line, flush=True)
     rows = []

@@ -52,7 +52,7 @@ def must_param(physics: SessionPhysics, attenuation_db_cm_mhz: float = 0.0):
     return p
 
 
-def firing_delays_s(physics: SessionPhysics) -> np.ndarray:
+def firing_delays_s(physics: SessionPhysics) -> tuple[np.ndarray, np.ndarray]:
     """SIMUS3's delays [n_tx, n_el] (>= 0) and the shift s_i [n_tx] of its time zero from SPEC's."""
     g = physics.geometry
     spec = g.directions @ g.element_pos_m.T / g.sound_speed_m_s  # SPEC 3.2: n_i . p_e / c

@@ -14,8 +14,9 @@
 3. Each re-rendered recording processed (`ulaop process --from ... --calibration`) with
    the beamformer's transmit model of the finite aperture (the default) and with the ideal
    plane wave (``--set processing.transmit_model=plane``, the code before; its own
-   calibration made the same way), and the S and Y vessels' error tables printed as in
-   docs/results.md.
+   calibration made the same way; and the finite aperture's with offset and scales
+   fitted on SIMUS3's 27-point grid phantom of tests/bench/independent_accuracy.py), and
+   the S and Y vessels' error tables printed as in docs/results.md.
 
 About 4 s a volume to re-render on 2 cores (SIMUS3's nine transmits); the two sessions
 run in parallel, each on a core.
@@ -24,6 +25,7 @@ run in parallel, each on a core.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing
 import sys
 import time
@@ -33,10 +35,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from acquisition.pipeline import processing_grid  # noqa: E402
+from acquisition.calibrate import calibration_toml  # noqa: E402
+from acquisition.config import load_config  # noqa: E402
+from acquisition.pipeline import Pipeline, processing_grid  # noqa: E402
 from acquisition.recorded import recorded_config  # noqa: E402
 from acquisition.report import error_table, motion_error_um, read_results  # noqa: E402
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y  # noqa: E402
+from processing.calibration import fit_calibration  # noqa: E402
+from tests.bench.independent_accuracy import grid_sets, raw_estimates  # noqa: E402
 from tests.bench.paper_table import config_text, ulaop  # noqa: E402
 from tests.independent import HybridPhysics, IndependentPhysics, rerender_recording  # noqa: E402
 
@@ -72,7 +78,16 @@ def calibrations(out: Path) -> dict[str, Path]:
         else:
             ulaop("calibrate", str(simus3), "--out", str(cal))
         cals[model] = cal
+    cals["aperture, grid"] = grid_calibration(out / "simus3-grid.toml")
     return cals
+
+
+def grid_calibration(path: Path) -> Path:
+    """Offset and scales fitted on SIMUS3's 27-point grid phantom (tests/bench/independent_accuracy.py)."""
+    fit = fit_calibration(*raw_estimates(Pipeline(load_config(REPO / "acquisition/configs/phantom.toml")), "simus3", grid_sets()))
+    fit = dataclasses.replace(fit, calibration=dataclasses.replace(fit.calibration, source=f"SIMUS3's 27-point grid phantom, {fit.targets} targets"))
+    path.write_text(calibration_toml(fit, "tests/bench/independent_paper.py grid_calibration"))
+    return path
 
 
 def main(argv=None) -> int:
@@ -99,16 +114,17 @@ def main(argv=None) -> int:
             print(line, flush=True)
     rows = []
     for label, _, simus3 in sources:
-        for model in MODELS:
-            processed = simus3.with_name(f"{simus3.stem}-{model}-processed.mcap")
+        for variant, cal in cals.items():
+            model = variant.split(",")[0]
+            processed = simus3.with_name(f"{simus3.stem}-{variant.replace(', ', '-')}-processed.mcap")
             fresh(processed)
-            ulaop("process", "--from", str(simus3), "--out", str(processed), "--calibration", str(cals[model]), "--set", f"processing.transmit_model={model}")
+            ulaop("process", "--from", str(simus3), "--out", str(processed), "--calibration", str(cal), "--set", f"processing.transmit_model={model}")
             cfg = recorded_config(processed)
             results = read_results(processed, cfg.name)
             gate = cfg.sequence.wavelength_m / 2
             motion = motion_error_um(results, processing_grid(cfg))
-            rows.append((label, model, error_table(results, gate, VESSEL_S).row(), error_table(results, gate, VESSEL_Y).row(), motion[0] if motion else None))
-    print("\n| run | transmit model | S mean / p75 / max [um] | S recall / precision | Y mean / p75 / max [um] | Y recall / precision | motion RMS [um] |")
+            rows.append((label, variant, error_table(results, gate, VESSEL_S).row(), error_table(results, gate, VESSEL_Y).row(), motion[0] if motion else None))
+    print("\n| run | transmit model, calibration | S mean / p75 / max [um] | S recall / precision | Y mean / p75 / max [um] | Y recall / precision | motion RMS [um] |")
     print("|---|---|---|---|---|---|---|")
     for label, model, s, y, motion in rows:
         m = f"{motion:.1f}" if motion is not None else "-"

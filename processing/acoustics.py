@@ -207,6 +207,20 @@ def delay_shift(points_m: np.ndarray, directions: np.ndarray, element_pos_m: np.
     return sound_speed_m_s * (np.linalg.pinv(a) @ b[..., None])[..., 0]  # minimum norm where the paths leave an axis free
 
 
+@nb.njit(inline="always", fastmath=True)
+def element_directivity(cos_t, kw2):
+    """A soft-baffled piston element's gain cos(theta) sinc(w sin(theta) / lambda), from
+    cos(theta) and kw2 = (pi w / lambda)^2, by the sinc's series in x^2 = kw2 sin^2(theta)
+    (x <= 2.1 for w <= pitch: error < 1e-4; branch-free, so loops over it vectorise)."""
+    x2 = kw2 * (1.0 - cos_t * cos_t)
+    return cos_t * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880)))))
+
+
+def directivity_kw2(element_width_m: float, wavelength_m: float) -> float:
+    """(pi w / lambda)^2, the argument :func:`element_directivity` takes."""
+    return (np.pi * element_width_m / wavelength_m) ** 2
+
+
 class TransmitModel(StrEnum):
     """How the beamformer takes a transmit's arrival at a voxel (``processing.transmit_model``)."""
 
@@ -257,7 +271,7 @@ def finite_aperture_transmit(
     radius = float(np.max(np.hypot(el[:, 0], el[:, 1])))
     wavelength = sound_speed_m_s / center_frequency_hz
     delay, ratio = np.empty((len(pts), len(n))), np.empty((len(pts), len(n)), np.complex128)
-    kw2 = (np.pi * element_width_m / wavelength) ** 2
+    kw2 = directivity_kw2(element_width_m, wavelength)
     sigma = pulse_sigma_s(center_frequency_hz, cycles)
     reach = int(np.ceil(ARRIVAL_REACH_SIGMAS * sigma / ARRIVAL_BIN_S))
     gaussian = np.exp(-0.5 * (np.arange(-reach, reach + 1) * ARRIVAL_BIN_S / sigma) ** 2)
@@ -284,11 +298,8 @@ def _arrival(pts, n, el, inv_c, f0, kw2, bin_s, step, n_points, gaussian, delay,
         for e in range(n_el):
             dx, dy, dz = pts[p, 0] - el[e, 0], pts[p, 1] - el[e, 1], pts[p, 2] - el[e, 2]
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            cos_t = max(dz / r, 0.0)
-            x2 = kw2 * (1.0 - cos_t * cos_t)
-            sinc = 1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880))))
             path[e] = r * inv_c
-            gain[e] = cos_t * sinc / r
+            gain[e] = element_directivity(max(dz / r, 0.0), kw2) / r
         h_re = np.empty(n_bins)
         h_im = np.empty(n_bins)
         for i in range(n_tx):

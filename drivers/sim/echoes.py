@@ -98,19 +98,13 @@ SCATTER_CHUNK = 256  # scatterers whose receive terms are computed in one vector
 
 @nb.njit(inline="always", fastmath=True)
 def _receive(px, py, pz, ex, ey, ez, inv_c, f, kw2, r_ref):
-    """Receive delay [s] and complex gain (directivity, spreading, phase) of one path.
-
-    Directivity cos(theta) sinc(w sin(theta) / lambda) uses the sinc's series in
-    x^2 = (pi w / lambda)^2 sin^2(theta) (x <= 2.1 for w <= pitch: error < 1e-4).
-    """
+    """Receive delay [s] and complex gain (directivity, spreading, phase) of one path
+    (:func:`processing.acoustics.element_directivity`)."""
     dx, dy, dz = px - ex, py - ey, pz - ez
     r2 = dx * dx + dy * dy + dz * dz
     inv_r = 1.0 / np.sqrt(r2)
-    cos_t = max(dz * inv_r, 0.0)
-    x2 = kw2 * (1.0 - cos_t * cos_t)
-    sinc = 1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880))))
     tau = r2 * inv_r * inv_c
-    gain = cos_t * sinc * r_ref * inv_r
+    gain = acoustics.element_directivity(max(dz * inv_r, 0.0), kw2) * r_ref * inv_r
     cos_p, sin_p = cis_turns(f * tau)
     return tau, gain * cos_p, -gain * sin_p
 
@@ -226,7 +220,7 @@ def _transmit_terms(geometry: EchoGeometry, positions_m: np.ndarray, amplitudes:
 
 def _common_args(geometry: EchoGeometry):
     """Carrier, element positions and (pi w / lambda)^2 as the kernels take them."""
-    kw2 = (np.pi * geometry.element_width_m / geometry.wavelength_m) ** 2
+    kw2 = acoustics.directivity_kw2(geometry.element_width_m, geometry.wavelength_m)
     return geometry.carrier_hz, np.ascontiguousarray(geometry.element_pos_m, np.float64), kw2
 
 

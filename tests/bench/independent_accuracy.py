@@ -1,6 +1,6 @@
 """The localizer on two physics: our simulator and SIMUS3 (PyMUST), which we did not write.
 
-    python tests/bench/independent_accuracy.py [--f-number F]
+    python tests/bench/independent_accuracy.py [--f-number F] [--voxel-m DX DY DZ]
 
 Linear point targets in water (the phantom config's probe, sequence, grid and box, SNR
 40 dB), rendered by each physics, beamformed and localized raw by the pipeline
@@ -97,10 +97,11 @@ def errors_um(calibration: Calibration, raw: np.ndarray, targets: np.ndarray) ->
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--f-number", type=float, default=None, help="the beamformer's receive f-number (default: the config's)")
+    parser.add_argument("--voxel-m", type=float, nargs=3, default=None, help="the beamformer's voxel [m] (default: the config's)")
     args = parser.parse_args()
     cfg = load_config(REPO / "acquisition/configs/phantom.toml")
-    if args.f_number is not None:
-        cfg = dataclasses.replace(cfg, processing=dataclasses.replace(cfg.processing, f_number=args.f_number))
+    changes = {"f_number": args.f_number, "voxel_m": None if args.voxel_m is None else tuple(args.voxel_m)}
+    cfg = dataclasses.replace(cfg, processing=dataclasses.replace(cfg.processing, **{k: v for k, v in changes.items() if v is not None}))
     phantom = [[tuple(v * 1e3 for v in p) for p in cfg.sim.points_m]]
     shipped = dataclasses.replace(shipped_calibration(), echo_delay_s=0.0)  # linear points: no agent delay
     rows = []

@@ -5,7 +5,7 @@ recorder, the processing node and the live view; this process renders the simula
 physics once beforehand, watches status, events and liveliness, shows progress, and
 stops everything cleanly: at the end of the session, on Ctrl-C, or when something fails.
 In every case the recording is closed and readable, no node is left running (each ends
-with this process, SIGKILL included: :mod:`acquisition.parent_watch`), and the exit code
+with this process, SIGKILL included: :mod:`acquisition.runtime.parent_watch`), and the exit code
 says how the session went:
 
 - a unit lost or faulted, or the recorder dead, failed (disk full, I/O error) or stale for
@@ -33,14 +33,14 @@ from typing import TypeVar
 import zenoh
 
 from acquisition.config import SessionConfig, compute_backend, expected_recording_bytes
-from acquisition.errors import Interrupted, RunFailure, UsageError
-from acquisition.messages import new_run_id
-from acquisition.network import open_session, reachable
-from acquisition.node import Node, live_nodes
-from acquisition.parent_watch import child_env
-from acquisition.progress import Progress
-from acquisition.realign import Realigner
-from acquisition.status import AcquireCounters, Counters, DriverCounters, ProcessingCounters, RecorderCounters
+from acquisition.nodes.realign import Realigner
+from acquisition.runtime.errors import Interrupted, RunFailure, UsageError
+from acquisition.runtime.messages import new_run_id
+from acquisition.runtime.network import open_session, reachable
+from acquisition.runtime.node import Node, live_nodes
+from acquisition.runtime.parent_watch import child_env
+from acquisition.runtime.progress import Progress
+from acquisition.runtime.status import AcquireCounters, Counters, DriverCounters, ProcessingCounters, RecorderCounters
 from recordings import frame, topics
 from recordings.storage import check_fits
 
@@ -158,7 +158,7 @@ def run_acquire(
         compute_backend(cfg)  # a "cuda" session on a host without a GPU: refused now, not by the processing node later
     out.parent.mkdir(parents=True, exist_ok=True)
     if any(u.simulated for u in cfg.units):
-        from acquisition.simulation import render
+        from acquisition.session.simulation import render
 
         with Progress("rendering physics", cfg.volumes) as bar:
             render(cfg, progress=lambda k, n: bar.update(k))
@@ -180,7 +180,7 @@ def run_acquire(
         procs = children.procs
         failure: tuple[str, str] | None = None  # (event code, message)
         complete = False  # every volume acquired: the processing node may take them all in
-        from acquisition.driver_node import default_sync_path
+        from acquisition.nodes.driver_node import default_sync_path
         from drivers.unit.trigger import reset_shared
 
         sync = default_sync_path(cfg, run)

@@ -34,9 +34,10 @@ from acquisition.config import (
     load_network,
     resolve_config,
 )
-from acquisition.errors import Interrupted, RunFailure, UsageError
-from acquisition.network import NetworkError
-from acquisition.priority import lower_node
+from acquisition.runtime.errors import Interrupted, RunFailure, UsageError
+from acquisition.runtime.network import NetworkError
+from acquisition.runtime.priority import lower_node
+from acquisition.runtime.version import software_version
 from drivers.unit.interface import UnitError
 from drivers.unit.settings import Backend
 from recordings.frame import FrameError
@@ -87,8 +88,8 @@ def cmd_validate(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from acquisition.progress import Progress
-    from acquisition.simulation import simulate_to_dir
+    from acquisition.runtime.progress import Progress
+    from acquisition.session.simulation import simulate_to_dir
 
     cfg = load_config(args.config)
     with Progress("rendering", cfg.volumes) as bar:
@@ -113,7 +114,7 @@ def _until_signalled() -> threading.Event:
     not by the handler: a handler runs between two bytecodes of the main thread, and
     ``Event.set`` there deadlocks when the main thread was inside ``stop.wait`` holding
     the event's lock (seen: a driver that never ended after its orchestrator died)."""
-    from acquisition.parent_watch import tie_to_parent
+    from acquisition.runtime.parent_watch import tie_to_parent
 
     stop = threading.Event()
     woken, wakeup = socket.socketpair()
@@ -133,7 +134,7 @@ def _until_signalled() -> threading.Event:
 
 
 def cmd_driver(args) -> int:
-    from acquisition.driver_node import run_driver
+    from acquisition.nodes.driver_node import run_driver
 
     cfg = load_config(args.config)
     stop = _until_signalled()
@@ -141,8 +142,8 @@ def cmd_driver(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from acquisition.network import open_session
-    from acquisition.recorder_node import Recorder
+    from acquisition.nodes.recorder_node import Recorder
+    from acquisition.runtime.network import open_session
 
     out = Path(args.out)
     if out.exists() and not args.force:
@@ -174,14 +175,14 @@ def cmd_acquire(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from acquisition.view_node import run_view
+    from acquisition.nodes.view_node import run_view
 
     lower_node(args.nice)
     return run_view(args.session, args.host, args.port, args.listen, args.connect, _until_signalled(), _security(args), args.run_id, args.recorder_wait)
 
 
 def cmd_replay(args) -> int:
-    from acquisition.replay_node import run_replay
+    from acquisition.nodes.replay_node import run_replay
 
     _readable(args.file)
     rate = None if args.max else args.rate
@@ -215,7 +216,7 @@ def cmd_repair(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from acquisition.export import export_recording
+    from acquisition.tools.export import export_recording
 
     _readable(args.file)
     out = Path(args.out)
@@ -228,7 +229,7 @@ def cmd_export(args) -> int:
 
 def cmd_process(args) -> int:
     if args.from_file:
-        from acquisition.offline import process_recording
+        from acquisition.tools.offline import process_recording
 
         if not args.out:
             raise UsageError("process --from: --out OUT.mcap is required")
@@ -242,8 +243,8 @@ def cmd_process(args) -> int:
         problems = ", ".join(f"{k} {v}" for k, v in counts.items() if k not in ("volumes", "localizations"))
         print(f"{out}: {counts['volumes']} volumes processed, {counts['localizations']} localizations from {args.from_file}{'; ' + problems if problems else ''}")
         return 0
-    from acquisition.network import open_session
-    from acquisition.processing_node import ProcessingNode, wait_for_config
+    from acquisition.nodes.processing_node import ProcessingNode, wait_for_config
+    from acquisition.runtime.network import open_session
 
     if not (args.session or args.config):
         raise UsageError("process: give --session S or --config CONFIG (live), or --from IN.mcap --out OUT.mcap (offline)")
@@ -283,7 +284,7 @@ def _setting(text: str) -> tuple[str, str]:
 
 
 def cmd_calibrate(args) -> int:
-    from acquisition.calibrate import calibrate_recordings, calibration_toml, phantom_targets
+    from acquisition.tools.calibrate import calibrate_recordings, calibration_toml, phantom_targets
 
     for f in args.file:
         _readable(f)
@@ -297,7 +298,7 @@ def cmd_calibrate(args) -> int:
         + "".join(f" --targets {Path(t).name}" for t in args.targets or [])
         + f" --echo-delay-s {args.echo_delay_s:g}"
         + (f" --degree {args.degree}" if args.degree else "")
-        + f" (ulaop {_version()})"
+        + f" (ulaop {software_version()})"
     )
     out.write_text(calibration_toml(fit, command), encoding="utf-8")
     c = fit.calibration
@@ -309,7 +310,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from acquisition.report import write_report
+    from acquisition.tools.report import write_report
 
     _readable(args.file)
     rows = write_report(Path(args.file), Path(args.out))
@@ -356,15 +357,6 @@ def _security(args, cfg=None):
     return cfg.network if cfg is not None else None
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("ulaop-stream")
-    except PackageNotFoundError:  # run from a source tree that is not installed
-        return "unknown (not installed)"
-
-
 def cmd_configs(args) -> int:
     for name in builtin_configs():
         path = builtin_config_path(name)
@@ -397,7 +389,7 @@ RECORDING_HELP = "an MCAP recording of a session"
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ulaop", description="Acquisition and streaming for two synchronized ULA-OP 256 units.")
-    p.add_argument("--version", action="version", version=f"ulaop {_version()}")
+    p.add_argument("--version", action="version", version=f"ulaop {software_version()}")
     p.add_argument("--debug", action="store_true", help="show tracebacks (also accepted after the verb)")
     p.add_argument("--log-level", choices=LOG_LEVELS, default="warning", help="the nodes' diagnostics on stderr from this level on (default warning; also accepted after the verb)")
     debug = argparse.ArgumentParser(add_help=False)

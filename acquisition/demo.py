@@ -16,10 +16,10 @@ import numpy as np
 
 from acquisition.acquire import run_acquire
 from acquisition.config import SessionConfig, derived_figures
-from acquisition.offline import process_recording
-from acquisition.progress import Progress
-from acquisition.report import write_report
-from acquisition.simulation import render
+from acquisition.runtime.progress import Progress
+from acquisition.session.simulation import render
+from acquisition.tools.offline import process_recording
+from acquisition.tools.report import write_report
 from recordings import frame, tables, topics
 from recordings.mcap_io import inspect, iter_frames
 

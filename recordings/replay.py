@@ -1,6 +1,6 @@
 """Replaying a recording: its frames in order, with the recorded timing scaled by a rate.
 
-Transport-free: the caller publishes what this yields (``acquisition/replay_node.py`` puts
+Transport-free: the caller publishes what this yields (``acquisition/nodes/replay_node.py`` puts
 it on zenoh), so replay timing is testable without a network.
 """
 

@@ -42,7 +42,7 @@ def event(s: str) -> str:
 
 
 def control(s: str, node: str) -> str:
-    """A driver node's command queryable (JSON in, JSON out: ``acquisition.control``)."""
+    """A driver node's command queryable (JSON in, JSON out: ``acquisition.nodes.control``)."""
     return f"{PREFIX}/{s}/control/{node}"
 
 

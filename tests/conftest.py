@@ -16,7 +16,7 @@ if not any(Path("/dev").glob("nvidia[0-9]*")):
 import pytest  # noqa: E402
 
 from acquisition.config import SessionConfig, builtin_config_path, load_config
-from acquisition.simulation import session_physics
+from acquisition.session.simulation import session_physics
 from drivers.sim.cache import RenderedSession, render_session
 from tests.nodes import REPO, reap_nodes, session_name
 

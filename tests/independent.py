@@ -144,9 +144,9 @@ def must_transmit_field(physics: SessionPhysics, points_m: np.ndarray, window_s:
 
 
 def independent_physics(cfg, cls: type[IndependentPhysics] | None = None, **extra) -> IndependentPhysics:
-    """The session's physics of ``cfg`` (acquisition.simulation.session_physics), with
+    """The session's physics of ``cfg`` (acquisition.session.simulation.session_physics), with
     SIMUS3's channel data (``cls``: IndependentPhysics or HybridPhysics)."""
-    from acquisition.simulation import session_physics
+    from acquisition.session.simulation import session_physics
 
     base = session_physics(cfg)
     return (cls or IndependentPhysics)(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)}, **extra)
@@ -194,7 +194,7 @@ def rerender_recording(src, dst, cls: type[IndependentPhysics] | None = None, pr
     """A copy of recording ``src`` whose channel data SIMUS3 computed (``cls``) for its own
     config's scene, motion and bubbles; every other frame (config, truth, events) as it
     was. Returns the rf frames replaced."""
-    from acquisition.recorded import recorded_config
+    from acquisition.config.recorded import recorded_config
     from recordings import frame
     from recordings.mcap_io import FrameWriter, iter_frames, read_metadata
     from recordings.replay import frame_messages

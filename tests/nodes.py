@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import TypeVar
 
 from acquisition.config import builtin_config_path
-from acquisition.network import open_session
-from acquisition.node import live_nodes
-from acquisition.status import Counters
+from acquisition.runtime.network import open_session
+from acquisition.runtime.node import live_nodes
+from acquisition.runtime.status import Counters
 from recordings import frame, topics
 
 REPO = Path(__file__).resolve().parents[1]

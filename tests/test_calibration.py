@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from acquisition.config import load_calibration, load_config, shipped_calibration
-from acquisition.pipeline import Pipeline
-from acquisition.report import pair
-from acquisition.simulation import session_physics
+from acquisition.session.pipeline import Pipeline
+from acquisition.session.simulation import session_physics
+from acquisition.tools.report import pair
 from processing.calibration import Calibration, CalibrationRefused, fit_calibration
 from tests.nodes import REPO, free_endpoint, session_config, session_name, ulaop
 
@@ -155,8 +155,8 @@ def test_a_phantom_that_cannot_support_the_correction_is_refused():
 
 
 def test_a_calibration_file_with_a_correction_round_trips_and_a_wrong_one_names_its_key(tmp_path):
-    from acquisition.calibrate import calibration_toml
     from acquisition.config import ConfigError
+    from acquisition.tools.calibrate import calibration_toml
 
     targets = lattice_targets()
     raw = targets - distortion_m(targets)

@@ -18,10 +18,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from acquisition.config import ConfigError, SessionConfig, builtin_config_path, load_config, parse_config
-from acquisition.network import open_session
-from acquisition.processing_node import ProcessingNode
-from acquisition.recorder_node import Recorder
-from acquisition.view_node import LiveView, ViewServer
+from acquisition.nodes.processing_node import ProcessingNode
+from acquisition.nodes.recorder_node import Recorder
+from acquisition.nodes.view_node import LiveView, ViewServer
+from acquisition.runtime.network import open_session
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames, read_metadata
 from tests.nodes import free_endpoint
@@ -186,8 +186,8 @@ def processing(zsession):
 
 @pytest.fixture(scope="module")
 def live_view(zsession):
-    from acquisition.node import Node
-    from acquisition.status import ViewCounters
+    from acquisition.runtime.node import Node
+    from acquisition.runtime.status import ViewCounters
 
     server = ViewServer("127.0.0.1", 0, "test")
     node = Node(zsession, S, "view", counters=ViewCounters())

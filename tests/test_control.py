@@ -7,10 +7,10 @@ import time
 
 import pytest
 
-from acquisition.control import MAX_COMMAND_BYTES, CommandError, DriverControl, encode_command, parse_command, parse_reply
-from acquisition.network import open_session
-from acquisition.node import Node
-from acquisition.status import DriverCounters
+from acquisition.nodes.control import MAX_COMMAND_BYTES, CommandError, DriverControl, encode_command, parse_command, parse_reply
+from acquisition.runtime.network import open_session
+from acquisition.runtime.node import Node
+from acquisition.runtime.status import DriverCounters
 from drivers.sim.backend import simulated_units
 from recordings import topics
 from tests.nodes import free_endpoint

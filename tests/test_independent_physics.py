@@ -17,7 +17,7 @@ import numpy as np
 from scipy.signal import hilbert
 
 from acquisition.config import load_config
-from acquisition.simulation import session_physics
+from acquisition.session.simulation import session_physics
 from processing import acoustics
 from tests.independent import IndependentPhysics, must_rf, must_transmit_field
 

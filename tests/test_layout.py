@@ -1,4 +1,4 @@
-"""The repository's layering (STYLE.md, README "Layout"): dependencies point down only.
+"""The repository's layering (README "Layout"): dependencies point down only.
 
 Read from the sources' import statements (any depth, lazy imports in functions too), so a
 new upward import fails here rather than in a reader's head."""
@@ -23,6 +23,10 @@ ALLOWED = {
     "acquisition": {"acquisition", "drivers", "processing", "recordings"},
 }
 
+# inside acquisition/, its rooms from the bottom up: each may import the rooms below it
+ACQUISITION_ROOMS = ("config", "runtime", "session", "nodes", "tools")
+ACQUISITION_TOP = ("acquire", "demo", "cli")  # orchestration and the command, in this order
+
 
 def imported_modules(path: Path) -> set[str]:
     tree = ast.parse(path.read_text(), str(path))
@@ -41,6 +45,35 @@ def test_a_layer_imports_only_what_lies_below_it(layer):
         if bad:
             wrong[str(path.relative_to(REPO))] = bad
     assert not wrong, wrong
+
+
+def acquisition_layer(module: str) -> int:
+    """The floor of an acquisition module (``acquisition.nodes.view_node`` -> 3)."""
+    parts = module.split(".")
+    floors = ACQUISITION_ROOMS + ACQUISITION_TOP
+    return floors.index(parts[1]) if len(parts) > 1 and parts[1] in floors else -1
+
+
+@pytest.mark.parametrize("room", ACQUISITION_ROOMS + ACQUISITION_TOP)
+def test_an_acquisition_room_imports_only_the_rooms_below_it(room):
+    """config < runtime < session < nodes < tools < acquire < demo < cli: a node never
+    imports a tool, the runtime never a node."""
+    paths = sorted((REPO / "acquisition" / room).rglob("*.py")) if room in ACQUISITION_ROOMS else [REPO / "acquisition" / f"{room}.py"]
+    floor = acquisition_layer(f"acquisition.{room}")
+    wrong = {}
+    for path in paths:
+        up = sorted(m for m in imported_modules(path) if m.startswith("acquisition.") and acquisition_layer(m) > floor)
+        if up:
+            wrong[str(path.relative_to(REPO))] = up
+    assert not wrong, wrong
+
+
+def test_acquisition_holds_its_jobs_as_rooms():
+    """Nothing loose beside the rooms but orchestration and the command."""
+    loose = sorted(p.stem for p in (REPO / "acquisition").glob("*.py") if p.name != "__init__.py")
+    assert loose == sorted(ACQUISITION_TOP)
+    rooms = {p.name for p in (REPO / "acquisition").iterdir() if (p / "__init__.py").exists()}
+    assert rooms == set(ACQUISITION_ROOMS) | {"configs"}  # configs: the shipped config files
 
 
 def test_drivers_holds_its_three_jobs_as_subpackages():

@@ -11,7 +11,7 @@ import pytest
 from scipy.signal import hilbert
 
 from acquisition.config import builtin_config_path, load_config
-from acquisition.simulation import session_physics
+from acquisition.session.simulation import session_physics
 from drivers.sim import scenes
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings

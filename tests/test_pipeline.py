@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from acquisition.config import builtin_config_path, load_config, shipped_calibration
-from acquisition.simulation import session_physics
+from acquisition.session.simulation import session_physics
 from processing import acoustics
 from processing.beamform import VolumeGrid
 from processing.motion import warp_to_reference

@@ -1,4 +1,4 @@
-"""The best-effort nodes' CPU priority (acquisition/priority.py), read back from the kernel."""
+"""The best-effort nodes' CPU priority (acquisition/runtime/priority.py), read back from the kernel."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 PROBE = """
 import os, threading
 import numba as nb, numpy as np
-from acquisition.priority import COMPUTE_THREAD_NICE, lower_this_thread
+from acquisition.runtime.priority import COMPUTE_THREAD_NICE, lower_this_thread
 
 @nb.njit(parallel=True)
 def work(a):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acquisition.report import Recorded, error_table, pair
+from acquisition.tools.report import Recorded, error_table, pair
 
 GATE = 208e-6
 
@@ -43,7 +43,7 @@ def test_the_report_of_a_recording_with_localizations_has_its_table_and_figures(
     """``write_report`` end to end on a hand-made processed recording: a bubble of the S
     vessel localized 5 um off in each of two volumes, one false localization."""
     from acquisition.config import builtin_config_path, load_config
-    from acquisition.report import write_report
+    from acquisition.tools.report import write_report
     from recordings import frame, topics
     from recordings.mcap_io import FrameWriter
 

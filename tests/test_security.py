@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from acquisition.config import ConfigError, NetworkSettings, builtin_config_path, load_config, parse_config
-from acquisition.network import open_session
+from acquisition.runtime.network import open_session
 from recordings import topics
 from recordings.mcap_io import inspect
 from tests.nodes import slow_config, ulaop, wait_until

@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from acquisition.config import load_config
-from acquisition.simulation import render
-from acquisition.status import DriverCounters, RecorderCounters
+from acquisition.runtime.status import DriverCounters, RecorderCounters
+from acquisition.session.simulation import render
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames
 from tests.nodes import SessionWatch, free_endpoint, slow_config, ulaop, wait_until
@@ -80,8 +80,8 @@ def recording_reads(out: Path, env: dict) -> None:
 
 
 def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, env, session):
-    from acquisition.network import open_session
-    from acquisition.node import Node
+    from acquisition.runtime.network import open_session
+    from acquisition.runtime.node import Node
 
     out, ep = tmp_path / "r.mcap", free_endpoint()
     rec = ulaop("record", "--session", session, "--out", str(out), "--listen", ep, env=env)
@@ -217,8 +217,8 @@ def test_a_second_acquire_of_a_running_session_is_refused_and_the_first_goes_on(
 
 
 def test_nodes_of_the_same_session_name_with_another_run_are_not_recorded(tmp_path, env, session):
-    from acquisition.network import open_session
-    from acquisition.node import Node
+    from acquisition.runtime.network import open_session
+    from acquisition.runtime.node import Node
 
     out, ep = tmp_path / "r.mcap", free_endpoint()
     rec = ulaop("record", "--session", session, "--out", str(out), "--listen", ep, "--run", "run-mine", env=env)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import zenoh
 
-from acquisition import network
-from acquisition.network import SharedMemory, open_session
+from acquisition.runtime import network
+from acquisition.runtime.network import SharedMemory, open_session
 from recordings import topics
 from tests.nodes import free_endpoint
 
@@ -26,7 +26,7 @@ FRAMES = 250
 # A slow consumer: samples wait in a zenoh FIFO (held in shared memory) while it sleeps.
 CONSUMER = """
 import struct, sys, time, zenoh
-from acquisition.network import open_session
+from acquisition.runtime.network import open_session
 with open_session(connect=[sys.argv[1]]) as z:
     sub = z.declare_subscriber("t/large", zenoh.handlers.FifoChannel(64))
     print("ready", flush=True)
@@ -96,8 +96,8 @@ def test_a_stopped_consumer_reads_every_frame_as_it_was_sent():
 def test_a_stopped_publisher_still_waits_for_its_consumers_to_hold_what_it_sent(monkeypatch, session):
     """A driver stopped by acquire (or whose unit faulted) must not leave while its last
     frames sit unread in its pool; but it leaves STOPPED_GRACE_S after the stop at most."""
-    from acquisition import node as node_module
-    from acquisition.node import Node
+    from acquisition.runtime import node as node_module
+    from acquisition.runtime.node import Node
 
     monkeypatch.setattr(node_module, "STOPPED_GRACE_S", 2.0)
     ep = free_endpoint()

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from acquisition.cli import build_parser
-from acquisition.control import COMMANDS
+from acquisition.nodes.control import COMMANDS
 from recordings import frame, tables, topics
 from recordings.viz import VIZ_TOPICS
 
@@ -284,7 +284,7 @@ def _raised_codes() -> dict[str, set[str]]:
         return None
 
     for d in ("acquisition", "drivers", "recordings"):
-        for path in sorted((ROOT / d).glob("*.py")):
+        for path in sorted((ROOT / d).rglob("*.py")):
             tree = ast.parse(path.read_text(encoding="utf-8"))
             for node in ast.walk(tree):
                 if isinstance(node, ast.Call):
@@ -329,9 +329,9 @@ def _config_keys() -> set[str]:
     """Every key the config parser reads: ``t.get("key", ...)`` (or ``r.get``), and every
     field of a settings class it reads whole (``_settings(t, SimSettings)``), less the
     fields it is given (a unit's ``name``)."""
-    import acquisition.config as config
+    import acquisition.config._reading as config
 
-    tree = ast.parse((ROOT / "acquisition" / "config.py").read_text(encoding="utf-8"))
+    tree = ast.parse((ROOT / "acquisition" / "config" / "_reading.py").read_text(encoding="utf-8"))
     keys = set()
     for node in ast.walk(tree):
         if not isinstance(node, ast.Call):

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from acquisition import sync
-from acquisition.status import AcquireCounters, DriverCounters, ProcessingCounters, RecorderCounters, ReplayCounters, ViewCounters
+from acquisition.runtime.status import AcquireCounters, DriverCounters, ProcessingCounters, RecorderCounters, ReplayCounters, ViewCounters
+from acquisition.session import sync
 
 SPEC = Path(__file__).resolve().parents[1] / "docs" / "spec.md"
 KINDS = {"driver-<unit>": DriverCounters, "recorder": RecorderCounters, "processing": ProcessingCounters, "view": ViewCounters, "replay": ReplayCounters, "acquire": AcquireCounters}

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from acquisition.config import load_config
-from acquisition.pipeline import processing_grid
-from acquisition.simulation import render
-from acquisition.status import DriverCounters, ProcessingCounters, RecorderCounters
+from acquisition.runtime.status import DriverCounters, ProcessingCounters, RecorderCounters
+from acquisition.session.pipeline import processing_grid
+from acquisition.session.simulation import render
 from processing.backends import backend_description, resolve_backend
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from acquisition.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
+from acquisition.session.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
 
 
 def block(volume, offset_ns=0):
@@ -163,7 +163,7 @@ def test_a_burst_session_waits_for_the_whole_burst_and_a_stream_for_tens_of_volu
     import dataclasses
 
     from acquisition.config import builtin_config_path, load_config
-    from acquisition.processing_node import BURST_PAIRING_BYTES, pairing_window
+    from acquisition.nodes.processing_node import BURST_PAIRING_BYTES, pairing_window
 
     paper = load_config(builtin_config_path("paper"))  # burst: 333 volumes of 3.54 MB halves
     assert pairing_window(paper) == paper.volumes == 333

@@ -179,8 +179,8 @@ def _vbeam(cfg, phys, grid: VolumeGrid, runs: int):
     from vbeam.data_importers import import_pyuff
     from vbeam.scan import linear_scan
 
-    from acquisition import messages  # here, not above: the GPU check runs without zenoh and mcap
-    from acquisition.export import array_geometry
+    from acquisition.runtime import messages  # here, not above: the GPU check runs without zenoh and mcap
+    from acquisition.tools.export import array_geometry
     from drivers.unit.interface import Block
     from recordings.export import export_uff
 

@@ -186,7 +186,7 @@ def _publisher(unit: str, endpoint: str, n: int) -> None:
     """One unit's frames into zenoh as fast as the recorder takes them (BLOCK)."""
     import zenoh
 
-    from acquisition.network import SharedMemory, open_session
+    from acquisition.runtime.network import SharedMemory, open_session
 
     items = unit_frames(unit, n)  # encoded before the clock: the publisher stands for a driver
     with open_session(connect=[endpoint]) as z:
@@ -211,7 +211,7 @@ def recorder(n: int, total_bytes: int, directory: Path, tree: Path = REPO) -> di
     """``ulaop record`` fed by two publisher processes: its rate from the moment its file
     held 10 % of the frames' bytes (size polled every 5 ms) to its final status, sent once
     the file is closed and synced, and its CPU per GB (/proc) over that window."""
-    from acquisition.network import open_session
+    from acquisition.runtime.network import open_session
     from tests.nodes import free_endpoint
 
     endpoint, out = free_endpoint(), directory / "recorder.mcap"

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.config import builtin_config_path, load_config
-from acquisition.simulation import session_physics
+from acquisition.session.simulation import session_physics
 from drivers.sim import echoes
 from drivers.sim.cache import render_session
 from processing import acoustics

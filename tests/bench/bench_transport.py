@@ -64,7 +64,7 @@ def rf_frames(n: int) -> list[bytes]:
 def _rendered_rf() -> np.ndarray:
     try:
         from acquisition.config import builtin_config_path, load_config
-        from acquisition.simulation import session_physics
+        from acquisition.session.simulation import session_physics
         from drivers.sim.cache import cache_root, open_rendered, physics_key
 
         phys = session_physics(load_config(builtin_config_path("paper")))
@@ -87,14 +87,14 @@ def _zenoh_config(endpoint: str, listen: bool, shm: bool):
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("transport/shared_memory/enabled", "true" if shm else "false")
-    c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")  # as in acquisition.network
+    c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")  # as in acquisition.runtime.network
     return c
 
 
 def _subscriber(endpoint: str, shm: bool, n: int) -> None:
     import zenoh
 
-    from acquisition.network import received_bytes
+    from acquisition.runtime.network import received_bytes
 
     with zenoh.open(_zenoh_config(endpoint, True, shm)) as z:
         sub = z.declare_subscriber("bench/rf", zenoh.handlers.FifoChannel(16))
@@ -115,7 +115,7 @@ def _subscriber(endpoint: str, shm: bool, n: int) -> None:
 def _publisher(endpoint: str, shm: bool, n: int) -> None:
     import zenoh
 
-    from acquisition.network import SharedMemory
+    from acquisition.runtime.network import SharedMemory
 
     frames = rf_frames(n)  # encoded before the clock starts: this measures the transport
     pool = SharedMemory() if shm else None  # the nodes' own pool (the one copy in)

@@ -34,9 +34,9 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from acquisition.config import load_config, shipped_calibration  # noqa: E402
-from acquisition.pipeline import Pipeline  # noqa: E402
-from acquisition.report import pair  # noqa: E402
-from acquisition.simulation import session_physics  # noqa: E402
+from acquisition.session.pipeline import Pipeline  # noqa: E402
+from acquisition.session.simulation import session_physics  # noqa: E402
+from acquisition.tools.report import pair  # noqa: E402
 from drivers.sim.simulator import SessionPhysics  # noqa: E402
 from processing.acoustics import TransmitModel  # noqa: E402
 from processing.calibration import RAW, Calibration, fit_calibration  # noqa: E402

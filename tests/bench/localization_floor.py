@@ -26,9 +26,9 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from acquisition.config import MotionCorrection, parse_config  # noqa: E402
-from acquisition.pipeline import EnsembleMember, Pipeline  # noqa: E402
-from acquisition.report import pair  # noqa: E402
-from acquisition.simulation import render  # noqa: E402
+from acquisition.session.pipeline import EnsembleMember, Pipeline  # noqa: E402
+from acquisition.session.simulation import render  # noqa: E402
+from acquisition.tools.report import pair  # noqa: E402
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y  # noqa: E402
 from processing.localization import noise_rms  # noqa: E402
 from recordings import tables  # noqa: E402

@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 from acquisition.config import builtin_config_path
-from acquisition.pipeline import processing_grid
-from acquisition.recorded import recorded_config
-from acquisition.report import error_table, motion_error_um, read_results
+from acquisition.config.recorded import recorded_config
+from acquisition.session.pipeline import processing_grid
+from acquisition.tools.report import error_table, motion_error_um, read_results
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 
 RUNS = (  # name, [sim] motion, [processing] motion, the paper's mean / p75 error [um]

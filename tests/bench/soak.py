@@ -26,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from acquisition.status import ProcessingCounters  # noqa: E402
+from acquisition.runtime.status import ProcessingCounters  # noqa: E402
 from recordings import frame, topics  # noqa: E402
 from recordings.mcap_io import inspect, iter_frames  # noqa: E402
 

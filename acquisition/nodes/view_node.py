@@ -15,9 +15,9 @@ import threading
 
 import foxglove
 
-from acquisition.network import open_session, received_bytes
-from acquisition.node import Node
-from acquisition.status import ViewCounters
+from acquisition.runtime.network import open_session, received_bytes
+from acquisition.runtime.node import Node
+from acquisition.runtime.status import ViewCounters
 from recordings import frame, topics
 from recordings.viz import VIZ_TOPICS, message_encoding, viz_messages, viz_schema
 

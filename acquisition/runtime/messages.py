@@ -1,7 +1,7 @@
 """The frames this application builds (SPEC section 4); their bytes come from the codec.
 
 ``common`` is the header every frame starts with (kind, session, seq, stamp_ns), as a
-node's :meth:`~acquisition.node.Node.header` or :func:`common_header` makes it.
+node's :meth:`~acquisition.runtime.node.Node.header` or :func:`common_header` makes it.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ Encoder = Callable[[dict], bytes]  # the common header in, the frame out
 def volume_result_frames(session: str, volume: int, result, grid, n_tx: int, with_iq: bool) -> list[tuple[str, str, Encoder]]:
     """The frames of one processed volume as (key, kind, encoder): its B-mode volume, its
     IQ volume with ``with_iq``, its motion estimate where one ran. ``result``: a
-    :class:`acquisition.pipeline.VolumeResult`. The live processing node and the offline
+    :class:`acquisition.session.pipeline.VolumeResult`. The live processing node and the offline
     reprocessing write these same frames; each gives the header (and so the seq)."""
     modes = (("bmode", result.bmode),) + ((("iq", result.iq),) if with_iq else ())
     out = [(topics.volume(session, mode), "volume", partial(volume_frame, volume=volume, mode=mode, grid=grid, n_tx=n_tx, data=data)) for mode, data in modes]

@@ -24,10 +24,10 @@ import time
 
 import zenoh
 
-from acquisition.errors import RunFailure
-from acquisition.messages import Sequencer, common_header
-from acquisition.network import SharedMemory
-from acquisition.status import Counters
+from acquisition.runtime.errors import RunFailure
+from acquisition.runtime.messages import Sequencer, common_header
+from acquisition.runtime.network import SharedMemory
+from acquisition.runtime.status import Counters
 from recordings import frame, topics
 
 log = logging.getLogger(__name__)
@@ -98,7 +98,7 @@ class Node:
         self.name = node_name
         self.run = run
         self.seq = Sequencer()
-        self.counters = counters if counters is not None else Counters()  # its kind's (acquisition.status)
+        self.counters = counters if counters is not None else Counters()  # its kind's (acquisition.runtime.status)
         self.rates: dict[str, float] = {}
         self.info: dict[str, str] = {}  # what the node states about itself in each status (e.g. its compute backend)
         self.state = "starting"

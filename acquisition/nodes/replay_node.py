@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 
 from acquisition.config import UNIT_NAMES
-from acquisition.errors import RunFailure
-from acquisition.network import open_session
-from acquisition.node import Node, live_nodes
-from acquisition.status import ReplayCounters
+from acquisition.runtime.errors import RunFailure
+from acquisition.runtime.network import open_session
+from acquisition.runtime.node import Node, live_nodes
+from acquisition.runtime.status import ReplayCounters
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import acquired, frame_messages, paced, renamed

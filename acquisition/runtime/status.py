@@ -105,7 +105,7 @@ class ProcessingCounters(Counters):
     queued: int = 0
     unfiltered: int = 0  # volumes the clutter filter could not use
     bad_frame: int = 0
-    # one per sync problem (acquisition.sync) and per failed volume, named by its event code
+    # one per sync problem (acquisition.session.sync) and per failed volume, named by its event code
     missed_trigger: int = 0
     trigger_mismatch: int = 0
     incomplete: int = 0

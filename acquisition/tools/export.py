@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.config import SessionConfig
-from acquisition.recorded import recorded_config
+from acquisition.config.recorded import recorded_config
 from recordings import topics
 from recordings.export import ArrayGeometry, ExportSummary, export_uff
 from recordings.mcap_io import iter_frames

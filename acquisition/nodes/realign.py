@@ -3,7 +3,7 @@
 A slave counts the master's triggers to know which transmit of which volume it fires; one
 it missed shifts every later transmit by one event, so from there on none of its halves
 pairs with the master's. Its driver sees this in its own trigger timecodes and raises
-``missed_trigger`` (:mod:`acquisition.control`). The orchestrator then, in stream mode:
+``missed_trigger`` (:mod:`acquisition.nodes.control`). The orchestrator then, in stream mode:
 
 1. has the master **hold**: it fires the rest of the volume V it is firing, then nothing;
 2. **re-arms** the slave aligned at volume V + 1 (its count restarts at that volume's
@@ -25,8 +25,8 @@ import queue
 import threading
 
 from acquisition.config import SessionConfig, acquisition_mode
-from acquisition.control import CommandError, encode_command, parse_reply
-from acquisition.node import Node
+from acquisition.nodes.control import CommandError, encode_command, parse_reply
+from acquisition.runtime.node import Node
 from drivers.unit.settings import LinkMode
 from recordings import frame, topics
 

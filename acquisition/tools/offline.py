@@ -3,9 +3,9 @@ every volume of a recording through the processing pipeline, as fast as possible
 
 The input's frames are copied verbatim (same keys, times and bytes) except earlier
 processing results (``volume``, ``motion``, ``loc``), which are replaced; each volume whose
-two halves pair up (:class:`acquisition.sync.Synchronizer`) gains a ``volume/bmode`` frame
+two halves pair up (:class:`acquisition.session.sync.Synchronizer`) gains a ``volume/bmode`` frame
 (and ``volume/iq`` with ``--iq``) and a ``motion`` frame, and every volume of a filtered
-ensemble its ``loc`` frame: the same :class:`acquisition.pipeline.Pipeline` as the live
+ensemble its ``loc`` frame: the same :class:`acquisition.session.pipeline.Pipeline` as the live
 node, without skipping. The ``/viz`` topics are derived anew, as the recorder does.
 """
 
@@ -19,14 +19,14 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-from acquisition import messages
 from acquisition.config import ConfigError, SessionConfig
-from acquisition.messages import Sequencer, common_header
-from acquisition.pipeline import Pipeline
-from acquisition.progress import Progress
-from acquisition.recorded import recorded_config
-from acquisition.recorder_node import software_version
-from acquisition.sync import Synchronizer
+from acquisition.config.recorded import recorded_config
+from acquisition.runtime import messages
+from acquisition.runtime.messages import Sequencer, common_header
+from acquisition.runtime.progress import Progress
+from acquisition.runtime.version import software_version
+from acquisition.session.pipeline import Pipeline
+from acquisition.session.sync import Synchronizer
 from processing.backends import ComputeBackend
 from processing.calibration import Calibration
 from recordings import frame, topics

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.config import ConfigError
-from acquisition.pipeline import Pipeline
-from acquisition.recorded import recorded_config
-from acquisition.report import pair
-from acquisition.sync import Synchronizer
+from acquisition.config.recorded import recorded_config
+from acquisition.session.pipeline import Pipeline
+from acquisition.session.sync import Synchronizer
+from acquisition.tools.report import pair
 from drivers.unit.settings import Scene
 from processing.calibration import RAW, CalibrationRefused, Fit, fit_calibration
 from recordings import frame, topics

@@ -7,8 +7,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from acquisition import messages
 from acquisition.config import SessionConfig
+from acquisition.runtime import messages
 from drivers.sim.backend import SimulatedUnit, simulated_units
 from drivers.sim.cache import RenderedSession, render_session
 from drivers.sim.simulator import SessionPhysics

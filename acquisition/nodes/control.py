@@ -19,9 +19,9 @@ two reads (:meth:`DriverControl.serve`), so a unit is only ever commanded from o
 a USB handle is not shared with zenoh's callback threads.
 
 A slave also checks each block's trigger timecodes against its own count
-(:class:`acquisition.sync.TriggerCount`): a trigger it missed raises ``missed_trigger`` with
+(:class:`acquisition.session.sync.TriggerCount`): a trigger it missed raises ``missed_trigger`` with
 the volume, without the processing node (which may be disabled). In stream mode it then
-reads nothing for up to REARM_WAIT_S, waiting to be re-armed (``acquisition.realign``):
+reads nothing for up to REARM_WAIT_S, waiting to be re-armed (``acquisition.nodes.realign``):
 its blocks are misaligned until then, and in fast pacing its reads are what fire the
 triggers, so not reading keeps the gap short. In burst mode it marks every misaligned
 volume of the download and sums them up at its end (``burst_volumes_lost``).
@@ -33,8 +33,8 @@ import json
 import time
 from dataclasses import dataclass
 
-from acquisition.node import Node
-from acquisition.sync import TriggerCount
+from acquisition.runtime.node import Node
+from acquisition.session.sync import TriggerCount
 from drivers.unit.interface import Block, UnitDriver, UnitError
 from drivers.unit.settings import LinkMode, SequenceSettings, UnitSettings
 from recordings import topics

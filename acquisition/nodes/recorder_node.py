@@ -6,7 +6,7 @@ congestion control slows the sources. Nothing is dropped and memory stays bounde
 backlog shows in ``status`` and a warning ``event`` says when the recorder falls behind.
 
 Each sample is copied out of zenoh in its callback, never held in a zenoh FIFO: a large
-frame arrives in its publisher's shared-memory pool (``acquisition.network.SharedMemory``),
+frame arrives in its publisher's shared-memory pool (``acquisition.runtime.network.SharedMemory``),
 and a buffer held here is one the publisher cannot reuse, so the copy frees it at once.
 
 What reaches the file, and what does not:
@@ -37,15 +37,15 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import zenoh
 
 from acquisition.config import ConfigError, SessionConfig
-from acquisition.network import received_bytes
-from acquisition.node import Node, query_config
-from acquisition.status import RecorderCounters
+from acquisition.runtime.network import received_bytes
+from acquisition.runtime.node import Node, query_config
+from acquisition.runtime.status import RecorderCounters
+from acquisition.runtime.version import software_version
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
 from recordings.storage import DiskSignal, DiskWatch
@@ -56,13 +56,6 @@ log = logging.getLogger(__name__)
 QUEUE_BYTES = 512 * 2**20  # the writer's queue holds at most this much
 BEHIND_WARNING = 0.75  # an event when the queue is this full
 FLUSH_INTERVAL_S = 1.0
-
-
-def software_version() -> str:
-    try:
-        return version("ulaop-stream")
-    except PackageNotFoundError:  # running from a source tree
-        return "0+unknown"
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """``ulaop process``: the live processing node.
 
 It subscribes to both units' ``rf``, pairs the halves of each volume (same volume index,
-equal ``trigger_ns``, unit clocks watched: :class:`acquisition.sync.Synchronizer`), and runs the session's
-:class:`acquisition.pipeline.Pipeline` on a worker thread, publishing ``volume/bmode``
+equal ``trigger_ns``, unit clocks watched: :class:`acquisition.session.sync.Synchronizer`), and runs the session's
+:class:`acquisition.session.pipeline.Pipeline` on a worker thread, publishing ``volume/bmode``
 (and ``volume/iq``), ``motion``, ``loc`` and its ``status``.
 
 It never holds the acquisition back: the subscriber callback only checks, copies and
@@ -26,14 +26,14 @@ from collections import deque
 import numpy as np
 import zenoh
 
-from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode, derived_figures
-from acquisition.network import received_bytes
-from acquisition.node import Node, query_config
-from acquisition.pipeline import Pipeline
-from acquisition.priority import lower_this_thread
-from acquisition.status import ProcessingCounters
-from acquisition.sync import DEFAULT_MAX_PENDING, Synchronizer
+from acquisition.runtime import messages
+from acquisition.runtime.network import received_bytes
+from acquisition.runtime.node import Node, query_config
+from acquisition.runtime.priority import lower_this_thread
+from acquisition.runtime.status import ProcessingCounters
+from acquisition.session.pipeline import Pipeline
+from acquisition.session.sync import DEFAULT_MAX_PENDING, Synchronizer
 from processing.backends import backend_description
 from recordings import frame, topics
 
@@ -183,7 +183,7 @@ class ProcessingNode:
         that lags could otherwise flood the session with one event per volume); the
         volumes of each kind are listed in one summary event at the end."""
         with self._cv:
-            n = getattr(self.counters, code) + 1  # a counter per problem code (acquisition.status)
+            n = getattr(self.counters, code) + 1  # a counter per problem code (acquisition.runtime.status)
             setattr(self.counters, code, n)
             listed = self._problem_volumes.setdefault(code, []) if volume >= 0 else None
             if listed is not None and len(listed) < SUMMARY_VOLUMES:

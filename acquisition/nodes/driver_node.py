@@ -7,7 +7,7 @@ also publishes the config (a frame, and a queryable for late joiners) and, in a
 simulated session, the ground truth of every volume.
 
 Between two reads it answers control commands on ``ulaop/<s>/control/driver-<unit>``
-(hold, re-arm, resume: :mod:`acquisition.control`), and a slave checks its own trigger
+(hold, re-arm, resume: :mod:`acquisition.nodes.control`), and a slave checks its own trigger
 count in every block, so that ``acquire`` can realign it after a missed trigger.
 """
 
@@ -19,12 +19,12 @@ import threading
 import time
 from pathlib import Path
 
-from acquisition import messages
 from acquisition.config import SessionConfig, acquisition_mode
-from acquisition.control import DriverControl
-from acquisition.network import open_session
-from acquisition.node import Node, query_config
-from acquisition.status import DriverCounters
+from acquisition.nodes.control import DriverControl
+from acquisition.runtime import messages
+from acquisition.runtime.network import open_session
+from acquisition.runtime.node import Node, query_config
+from acquisition.runtime.status import DriverCounters
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
 from drivers.unit.settings import Backend
 from recordings import frame, topics
@@ -59,7 +59,7 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
         from drivers.usb_link.backend import UsbUnit
 
         return UsbUnit(unit.name, unit.serial), None
-    from acquisition.simulation import render
+    from acquisition.session.simulation import render
     from drivers.sim.backend import SimulatedUnit, simulated_hardware
 
     rendered = render(cfg)

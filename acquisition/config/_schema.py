@@ -1,0 +1,234 @@
+"""The session config's schema: frozen SI dataclasses, one field per key (a new key is its
+field, its :func:`~drivers.unit.settings.setting` rule and its line in docs/config.md),
+and their round trip through plain data (the recorded `config` frame)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from acquisition.config._rules import validate
+from acquisition.config._tables import ConfigError, _existing_file, _increasing, _svd_cutoff, shipped_calibration
+from drivers.unit.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, SimSettings, UnitSettings, setting
+from processing.acoustics import TransmitModel
+from processing.backends import ComputeBackend
+from processing.calibration import Calibration
+
+
+class Compression(StrEnum):  # of the recording's chunks of small messages
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+    NONE = "none"
+
+
+class MotionCorrection(StrEnum):  # also the motion frame's stage (SPEC section 4)
+    AFFINE = "affine"  # stage 1: rigid, 6 DOF
+    TWO_STAGE = "two-stage"  # + a B-spline free-form deformation
+    NONE = "none"
+
+
+class Clutter(StrEnum):
+    SVD = "svd"  # singular-value cut-offs
+    ROBUST = "robust"  # still-tissue background, for slow flow
+
+
+class Layout(StrEnum):  # of the sparse array's elements
+    SPIRAL = "spiral"
+    ELEMENTS = "elements"  # listed in the config
+
+
+COMPRESSIONS = tuple(Compression)
+MOTION_MODES = tuple(MotionCorrection)
+TABLES = ("session", "probe", "sequence", "receive", "units", "sim", "processing", "calibration", "network", "recording", "link", "faults")
+
+
+@dataclass(frozen=True)
+class ReceiveSettings:
+    fs_hz: float
+    depth_m: tuple[float, float]
+    half_width_m: float  # |x|, |y| of the imaged field, sets the receive window
+
+
+@dataclass(frozen=True)
+class ProcessingSettings:
+    """The processing node: the beamformed box, motion estimation, clutter filter,
+    localization and super-resolution (issue 5)."""
+
+    enabled: bool = True
+    backend: ComputeBackend = ComputeBackend.AUTO  # beamforming
+    roi_x_m: tuple[float, float] | None = setting(None, check=_increasing)  # None: the imaged box of [receive]
+    roi_y_m: tuple[float, float] | None = setting(None, check=_increasing)
+    roi_z_m: tuple[float, float] | None = setting(None, check=lambda b: 0 < b[0] < b[1])
+    voxel_m: tuple[float, float, float] = setting((1.5e-4, 1.5e-4, 1.0e-4), check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
+    # the motion estimate's grid over the same box (None: voxel_m); finer than voxel_m, the
+    # beamformed volume is spline-interpolated onto it (processing.motion.BasebandResampler)
+    motion_voxel_m: tuple[float, float, float] | None = setting(None, check=lambda v: all(1e-6 <= x <= 1e-2 for x in v))
+    f_number: float = setting(1.0, check=lambda v: 0 < v <= 10)
+    transmit_model: TransmitModel = TransmitModel.APERTURE  # each transmit's arrival at a voxel (processing.acoustics)
+    motion: MotionCorrection = MotionCorrection.AFFINE
+    ffd_every: int = setting(10, check=lambda v: v >= 1)  # stage 2 on every n-th processed volume (the others reuse the last)
+    clutter: Clutter = Clutter.SVD
+    svd_ensemble: int = setting(64, check=lambda v: 8 <= v <= 1024)  # volumes per clutter-filter block
+    svd_cutoff: tuple[int, int] | None = setting(None, read=_svd_cutoff)  # (first kept, first dropped) singular vector; None: automatic
+    sr_voxel_m: float = setting(2.0e-5, check=lambda v: 1e-6 <= v <= 1e-3)
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    """zenoh endpoints and, for a network beyond loopback, who may join and how links are
+    encrypted. Secrets are never in the config (it is recorded): only paths to files."""
+
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    user: str | None = None  # this node's zenoh user name
+    password_file: str | None = setting(None, read=_existing_file)  # holds this node's password (one line)
+    users_file: str | None = setting(None, read=_existing_file)  # zenoh's "user:password" lines: who may connect
+    tls_ca: str | None = setting(None, read=_existing_file)  # PEM: the lab's certificate authority
+    tls_certificate: str | None = setting(None, read=_existing_file)  # PEM: this host's certificate (signed by tls_ca)
+    tls_private_key: str | None = setting(None, read=_existing_file)  # PEM: its private key
+    stale_s: float = setting(5.0, check=lambda v: 0.5 <= v <= 3600)  # a node whose last status is older than this is reported stale
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_ca is not None
+
+    def endpoints(self, listen=(), connect=()) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(listen, connect): endpoints given on a command line replace these, as a pair."""
+        return (tuple(listen), tuple(connect)) if (listen or connect) else (self.listen, self.connect)
+
+
+@dataclass(frozen=True)
+class RecordingSettings:
+    compression: Compression = Compression.LZ4
+    flush_interval_s: float = setting(1.0, check=lambda v: 0.05 <= v <= 3600)  # the chunk in progress is closed and synced at least this often
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    name: str
+    volumes: int
+    probe: ProbeSettings
+    sequence: SequenceSettings
+    receive: ReceiveSettings
+    units: tuple[UnitSettings, ...]
+    sim: SimSettings
+    processing: ProcessingSettings
+    network: NetworkSettings
+    recording: RecordingSettings
+    faults: FaultSettings
+    link: LinkSettings = LinkSettings()  # absent from recordings made before the link budget
+    calibration: Calibration = dataclasses.field(default_factory=lambda: shipped_calibration())  # absent from recordings made before it
+
+    def unit(self, name: str) -> UnitSettings:
+        for u in self.units:
+            if u.name == name:
+                return u
+        raise KeyError(f"no unit {name!r} in session {self.name!r}")
+
+    @property
+    def master(self) -> UnitSettings:
+        return next(u for u in self.units if u.is_master)
+
+    def to_dict(self) -> dict:
+        """The validated config as plain JSON-safe data, SI units (the `config` frame)."""
+        return _plain(dataclasses.asdict(self))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<config frame>") -> SessionConfig:
+        """Rebuild from :meth:`to_dict` output (a recording's config), re-validating it."""
+        try:
+            cfg = _build(cls, _migrated(data))
+            validate(cfg, source)
+        except ConfigError:
+            raise
+        except (TypeError, KeyError, ValueError, AttributeError, IndexError, ArithmeticError) as exc:
+            # a config frame's fields can be any JSON: whatever they break is this error
+            raise ConfigError("config", f"not a valid session config ({type(exc).__name__}: {exc})", source) from None
+        return cfg
+
+
+def _migrated(data: dict) -> dict:
+    """A config frame of an older version in today's shape: ``processing.echo_delay_s``
+    became a key of the calibration (with the shipped calibration's other values)."""
+    processing = data.get("processing") if isinstance(data, dict) else None
+    if isinstance(processing, dict) and "echo_delay_s" in processing and "calibration" not in data:
+        processing = dict(processing)
+        delay = processing.pop("echo_delay_s")
+        return {**data, "processing": processing, "calibration": {**dataclasses.asdict(shipped_calibration()), "echo_delay_s": delay}}
+    return data
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _build(cls, data):
+    """Inverse of dataclasses.asdict for our (nested, tuple-holding) settings classes."""
+    if dataclasses.is_dataclass(cls):
+        if not isinstance(data, dict):
+            raise TypeError(f"{cls.__name__}: an object, not {type(data).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        extra = set(data) - set(fields)
+        if extra:
+            raise KeyError(f"unknown field(s) {sorted(extra)} in {cls.__name__}")
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for name, value in data.items():
+            _check_scalar(cls.__name__, name, fields[name].type, value)
+            hint = hints[name]
+            if isinstance(hint, type) and issubclass(hint, StrEnum):  # a choice: one of its members (ValueError)
+                kwargs[name] = hint(value)
+            else:
+                kwargs[name] = _build(_TYPES.get((cls.__name__, name)), value)
+        return cls(**kwargs)
+    if cls == "units":
+        return tuple(_build(UnitSettings, u) for u in data)
+    if isinstance(data, list):
+        return tuple(_build(None, v) for v in data)
+    return data
+
+
+_SCALARS = {"float": (int, float), "int": (int,), "str": (str,), "bool": (bool,)}
+
+
+def _check_scalar(owner: str, name: str, annotation: str, value) -> None:
+    """A field annotated as a plain scalar (optionally ``| None``) must hold one."""
+    kinds = [k.strip() for k in str(annotation).split("|")]
+    if not all(k in _SCALARS or k == "None" for k in kinds):
+        return  # tuples, dicts, nested settings: checked by what builds and validates them
+    if value is None and "None" in kinds:
+        return
+    if isinstance(value, bool) and "bool" not in kinds:
+        raise TypeError(f"{owner}.{name}: {value!r} is not a {' or '.join(kinds)}")
+    if not any(isinstance(value, _SCALARS[k]) for k in kinds if k != "None"):
+        raise TypeError(f"{owner}.{name}: {value!r} is not a {' or '.join(kinds)}")
+
+
+_TYPES: dict[tuple[str, str], Any] = {
+    ("SessionConfig", "probe"): ProbeSettings,
+    ("SessionConfig", "sequence"): SequenceSettings,
+    ("SessionConfig", "receive"): ReceiveSettings,
+    ("SessionConfig", "units"): "units",
+    ("SessionConfig", "sim"): SimSettings,
+    ("SessionConfig", "processing"): ProcessingSettings,
+    ("SessionConfig", "network"): NetworkSettings,
+    ("SessionConfig", "recording"): RecordingSettings,
+    ("SessionConfig", "faults"): FaultSettings,
+    ("SessionConfig", "link"): LinkSettings,
+    ("SessionConfig", "calibration"): Calibration,
+}

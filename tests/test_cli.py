@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from acquisition import cli
+from acquisition.cli import _session_verbs as cli_session_verbs
 from acquisition.config import builtin_config_path, builtin_configs
 from processing.backends import cuda_available
 
@@ -69,7 +70,7 @@ def test_ctrl_c_in_any_verb_exits_130(monkeypatch, capsys):
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "cmd_configs", interrupted)
+    monkeypatch.setattr(cli_session_verbs, "cmd_configs", interrupted)
     assert cli.main(["configs"]) == 130
     assert capsys.readouterr().err.strip() == "error: interrupted"
 

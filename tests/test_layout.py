@@ -58,7 +58,8 @@ def acquisition_layer(module: str) -> int:
 def test_an_acquisition_room_imports_only_the_rooms_below_it(room):
     """config < runtime < session < nodes < tools < acquire < demo < cli: a node never
     imports a tool, the runtime never a node."""
-    paths = sorted((REPO / "acquisition" / room).rglob("*.py")) if room in ACQUISITION_ROOMS else [REPO / "acquisition" / f"{room}.py"]
+    folder = REPO / "acquisition" / room
+    paths = sorted(folder.rglob("*.py")) if folder.is_dir() else [folder.with_suffix(".py")]
     floor = acquisition_layer(f"acquisition.{room}")
     wrong = {}
     for path in paths:
@@ -69,11 +70,11 @@ def test_an_acquisition_room_imports_only_the_rooms_below_it(room):
 
 
 def test_acquisition_holds_its_jobs_as_rooms():
-    """Nothing loose beside the rooms but orchestration and the command."""
+    """Nothing beside the rooms but orchestration (a package), the demo and the command (a package)."""
     loose = sorted(p.stem for p in (REPO / "acquisition").glob("*.py") if p.name != "__init__.py")
-    assert loose == sorted(ACQUISITION_TOP)
+    assert loose == ["demo"]
     rooms = {p.name for p in (REPO / "acquisition").iterdir() if (p / "__init__.py").exists()}
-    assert rooms == set(ACQUISITION_ROOMS) | {"configs"}  # configs: the shipped config files
+    assert rooms == set(ACQUISITION_ROOMS) | {"acquire", "cli", "configs"}  # configs: the shipped config files
 
 
 def test_drivers_holds_its_three_jobs_as_subpackages():

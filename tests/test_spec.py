@@ -296,7 +296,7 @@ def _raised_codes() -> dict[str, set[str]]:
                         add(args[0], "error")
                     elif name in ("SyncProblem", "_problem") and args and args[0] is not None:
                         add(args[0], "warning")
-                elif path.name == "acquire.py" and (isinstance(node, ast.Return) or (isinstance(node, ast.Assign) and [getattr(t, "id", None) for t in node.targets] == ["failure"])):
+                elif "acquire" in path.parts and (isinstance(node, ast.Return) or (isinstance(node, ast.Assign) and [getattr(t, "id", None) for t in node.targets] == ["failure"])):
                     value = node.value
                     if isinstance(value, ast.Tuple) and len(value.elts) == 2 and isinstance(value.elts[0], ast.Constant) and isinstance(value.elts[1], (ast.JoinedStr, ast.Constant)):
                         add(value.elts[0].value)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from acquisition.config._tables import ConfigError
+from drivers.unit.settings import LinkMode
 from processing import acoustics
 from processing.backends import resolve_backend
 
@@ -23,7 +24,7 @@ def compute_backend(cfg: SessionConfig, backend: str | None = None) -> str:
         raise ConfigError("processing.backend", str(exc).removeprefix("backend: ") + '; use backend = "auto" or "cpu" on this host', f"session {cfg.name!r}") from None
 
 
-def acquisition_mode(cfg: SessionConfig) -> str:
+def acquisition_mode(cfg: SessionConfig) -> LinkMode:
     """``stream`` or ``burst``: how this session's channel data leave the units."""
     fig = derived_figures(cfg)
     return cfg.link.choose(fig["rate_per_unit_bytes_s"], fig["session_bytes"] / len(cfg.units))

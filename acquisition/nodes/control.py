@@ -116,7 +116,7 @@ class DriverControl:
     what realignment changes in the node's bookkeeping (``on_rearm(volume)``: the volumes
     before it that were not acquired are given up, not missing)."""
 
-    def __init__(self, node: Node, driver: UnitDriver, unit: UnitSettings, sequence: SequenceSettings, volumes: int, mode: str, on_rearm=None):
+    def __init__(self, node: Node, driver: UnitDriver, unit: UnitSettings, sequence: SequenceSettings, volumes: int, mode: LinkMode, on_rearm=None):
         self.node, self.driver, self.unit = node, driver, unit
         self.volumes, self.mode = volumes, mode
         self.on_rearm = on_rearm
@@ -196,7 +196,7 @@ class DriverControl:
     # ---------------------------------------------------------------- end
     def finish(self, never_arrived: set[int]) -> None:
         """End of the run: a burst download with misaligned volumes says what it lost."""
-        if self.mode != "burst" or not self.misaligned:
+        if self.mode != LinkMode.BURST or not self.misaligned:
             return
         missed, first = self.count.missed, self.misaligned[0]
         lost = sorted(set(self.misaligned) | set(never_arrived))

@@ -34,6 +34,7 @@ from acquisition.runtime.priority import lower_this_thread
 from acquisition.runtime.status import ProcessingCounters
 from acquisition.session.pipeline import Pipeline
 from acquisition.session.sync import DEFAULT_MAX_PENDING, Synchronizer
+from drivers.unit.settings import LinkMode
 from processing.backends import backend_description
 from recordings import frame, topics
 
@@ -53,7 +54,7 @@ def pairing_window(cfg: SessionConfig) -> int:
     the whole burst (two driver processes behind one recorder: at 64, 91 of the paper's
     333 volumes were dropped as incomplete), so a burst waits for all of it, up to
     BURST_PAIRING_BYTES of halves."""
-    if acquisition_mode(cfg) != "burst":
+    if acquisition_mode(cfg) != LinkMode.BURST:
         return DEFAULT_MAX_PENDING
     half = derived_figures(cfg)["bytes_per_volume_per_unit"]
     return max(DEFAULT_MAX_PENDING, min(cfg.volumes, int(BURST_PAIRING_BYTES // half)))

@@ -10,10 +10,9 @@ from __future__ import annotations
 import time
 
 from drivers.sim.cache import RenderedSession
-from drivers.unit import safety
 from drivers.unit.device_model import EndpointStall, LinkDown, SimulatedHardware
-from drivers.unit.interface import Block, UnitDriver, UnitState, UnitStatus, verified
-from drivers.unit.settings import FaultSettings, LinkSettings, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.interface import Block, UnitDriver, UnitState, UnitStatus
+from drivers.unit.settings import FaultSettings, LinkMode, LinkSettings, Pacing, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.unit.trigger import TriggerLine
 
 
@@ -22,8 +21,7 @@ class SimulatedUnit(UnitDriver):
         self.hardware = hardware
         self.name = hardware.name
 
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
-        safety.check_sequence(self.name, sequence, probe)
+    def _configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode) -> None:
         self.hardware.configure(unit, sequence, probe, volumes, mode)
 
     def arm(self) -> None:
@@ -32,15 +30,14 @@ class SimulatedUnit(UnitDriver):
     def start(self) -> None:
         self.hardware.start()
 
-    def read_block(self, timeout_s: float) -> Block | None:
+    def _read_block(self, timeout_s: float) -> Block | None:
         try:
-            block = self.hardware.next_block(timeout_s)
+            return self.hardware.next_block(timeout_s)
         except EndpointStall:
             return None  # in process there is no endpoint to halt: the data just wait
         except LinkDown as down:
             time.sleep(max(0.0, min(timeout_s, down.until - time.monotonic())))  # nor a cable
             return None
-        return verified(block)
 
     def stop(self) -> None:
         self.hardware.stop()
@@ -65,7 +62,7 @@ class SimulatedUnit(UnitDriver):
 
 
 def simulated_hardware(
-    units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: str, faults: FaultSettings = FaultSettings(), sync_path=None, memory_bytes: float = LinkSettings.memory_bytes
+    units: tuple[UnitSettings, ...], rendered: RenderedSession, prf_hz: float, pacing: Pacing, faults: FaultSettings = FaultSettings(), sync_path=None, memory_bytes: float = LinkSettings.memory_bytes
 ) -> dict[str, SimulatedHardware]:
     """Simulated units joined by one trigger line (the sync cable), as the hardware that
     either backend drives.

@@ -73,7 +73,7 @@ class SessionPhysics:
         if sim.scene == Scene.WIRE:
             depth = self.depth_m[0] + WIRE_DEPTH_FRACTION * (self.depth_m[1] - self.depth_m[0])
             parts.append(scenes.wire(depth, self.half_width_m, wl))
-        if sim.scene in ("speckle", "paper"):
+        if sim.scene in (Scene.SPECKLE, Scene.PAPER):
             parts.append(scenes.speckle(self.depth_m, self.half_width_m, sim.speckle_density_per_mm3, sim.seed))
         merged = scenes.merge(*parts)
         # in depth order: a chunk of neighbours then lands on nearby samples of each channel,

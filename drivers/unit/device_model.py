@@ -107,7 +107,7 @@ class SimulatedHardware:
         self.unit: UnitSettings | None = None
         self.sequence: SequenceSettings | None = None
         self.volumes = 0
-        self.mode = "stream"
+        self.mode = LinkMode.STREAM
         self.temperature_c = UNIT_TEMPERATURE_C
         self._link_down_until = 0.0  # monotonic time the cable is back
         self._replugged: set[int] = set()
@@ -123,7 +123,7 @@ class SimulatedHardware:
     def state(self) -> UnitState:
         return self.machine.state
 
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
+    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode = LinkMode.STREAM) -> None:
         self.machine.check("configure")
         if unit.name != self.name:
             raise UnitStateError(f"unit {self.name}: was given the settings of unit {unit.name}")

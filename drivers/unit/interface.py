@@ -16,7 +16,8 @@ from types import MappingProxyType
 import numpy as np
 from isal.isal_zlib import crc32 as _isal_crc32
 
-from drivers.unit.settings import ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit import safety
+from drivers.unit.settings import LinkMode, ProbeSettings, SequenceSettings, UnitSettings
 
 
 class UnitState(enum.Enum):
@@ -76,7 +77,7 @@ def crc32(data: np.ndarray) -> int:
 
 
 def verified(block: Block | None) -> Block | None:
-    """The block if its payload matches the unit's CRC (every backend checks, on the host)."""
+    """The block if its payload matches the unit's CRC (checked on the host, for every backend)."""
     if block is not None:
         actual = crc32(block.data)
         if actual != block.crc32:
@@ -97,17 +98,27 @@ class UnitStatus:
 
 
 class UnitDriver(abc.ABC):
-    """A ULA-OP 256 unit, as the acquisition layer sees it."""
+    """A ULA-OP 256 unit, as the acquisition layer sees it.
+
+    The checks every backend shares run here, once: ``configure``, ``read_block`` and
+    ``rearm`` check, then call the backend's hook (``_configure``, ``_read_block``,
+    ``_rearm``); a backend implements those hooks and the other abstract methods.
+    """
 
     name: str
     link_counters: Mapping[str, int] = MappingProxyType({})  # the link's recoveries, by kind (USB)
 
-    @abc.abstractmethod
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
+    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode = LinkMode.STREAM) -> None:
         """Check the sequence against the probe's limits (:mod:`drivers.unit.safety`), then load
-        it and the receive settings (idle or stopped -> configured). ``mode``: "stream"
-        (blocks as they are acquired) or "burst" (the whole session into the unit's
+        it and the receive settings (idle or stopped -> configured). ``mode``: ``STREAM``
+        (blocks as they are acquired) or ``BURST`` (the whole session into the unit's
         memory first). Nothing that was not checked here can be armed."""
+        safety.check_sequence(self.name, sequence, probe)
+        self._configure(unit, sequence, probe, volumes, mode)
+
+    @abc.abstractmethod
+    def _configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode) -> None:
+        """The backend's load of the settings, the sequence already checked."""
 
     @abc.abstractmethod
     def arm(self) -> None:
@@ -120,13 +131,17 @@ class UnitDriver(abc.ABC):
         (armed -> running). A master refuses to start before its slave is armed.
         """
 
-    @abc.abstractmethod
     def read_block(self, timeout_s: float) -> Block | None:
         """The next block, in order; None if none arrived within ``timeout_s``.
 
         Raises DeviceLost, UnitFault, BlockCorrupt (the block is skipped, the unit keeps
         running).
         """
+        return verified(self._read_block(timeout_s))
+
+    @abc.abstractmethod
+    def _read_block(self, timeout_s: float) -> Block | None:
+        """The backend's next block (or None), as received: ``read_block`` checks its CRC."""
 
     @abc.abstractmethod
     def stop(self) -> None:
@@ -134,7 +149,7 @@ class UnitDriver(abc.ABC):
 
     # A slave that missed a trigger fires every later transmit one event late. It is put
     # right at a volume boundary: the master holds, the slave is re-armed aligned at the
-    # next volume, the master resumes (``acquisition.realign``).
+    # next volume, the master resumes (``acquisition.nodes.realign``).
     @abc.abstractmethod
     def hold(self) -> int:
         """Master, running: fire the rest of the volume being fired, then no trigger until

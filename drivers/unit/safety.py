@@ -8,7 +8,7 @@ model), so a host bug cannot fire outside the probe's limits either.
 
 from __future__ import annotations
 
-from drivers.unit.interface import UnitStateError
+from drivers.unit import interface  # the module, not its names: interface imports this one
 from drivers.unit.settings import ProbeSettings, SequenceSettings
 
 # Front-end temperature at which a unit trips and stops transmitting.
@@ -28,4 +28,4 @@ def check_sequence(unit: str, sequence: SequenceSettings, probe: ProbeSettings) 
     """Raise :class:`UnitStateError` naming the unit if the sequence breaks a probe limit."""
     problem = sequence_problem(sequence, probe)
     if problem:
-        raise UnitStateError(f"unit {unit}: refuses the sequence: {problem[0]}: {problem[1]}")
+        raise interface.UnitStateError(f"unit {unit}: refuses the sequence: {problem[0]}: {problem[1]}")

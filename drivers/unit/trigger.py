@@ -50,9 +50,9 @@ def reset_shared(path: str | Path) -> None:
 
 
 class TriggerLine:
-    def __init__(self, prf_hz: float, pacing: str = "realtime", missed_by_slave: tuple[int, ...] = (), shared_path: str | Path | None = None):
+    def __init__(self, prf_hz: float, pacing: Pacing = Pacing.REALTIME, missed_by_slave: tuple[int, ...] = (), shared_path: str | Path | None = None):
         """``shared_path``: the file both units' processes map (created if missing)."""
-        if pacing not in ("realtime", "fast"):
+        if pacing not in (Pacing.REALTIME, Pacing.FAST):
             raise ValueError(f"pacing: {pacing!r} is not 'realtime' or 'fast'")
         self.pri_ns = 1e9 / prf_hz
         self.pacing = pacing

@@ -24,9 +24,8 @@ import usb.core
 import usb.util
 from usb.backend.libusb1 import LIBUSB_ERROR_NO_DEVICE, LIBUSB_ERROR_PIPE
 
-from drivers.unit import safety
-from drivers.unit.interface import Block, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus, verified
-from drivers.unit.settings import ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.interface import Block, DeviceLost, UnitDriver, UnitError, UnitState, UnitStatus
+from drivers.unit.settings import LinkMode, ProbeSettings, SequenceSettings, UnitSettings
 from drivers.usb_link import protocol as proto
 
 RECONNECT_TIMEOUT_S = 5.0  # how long a unit may be off the bus before it counts as lost
@@ -204,8 +203,7 @@ class UsbUnit(UnitDriver):
             raise _Recovered from None
 
     # ---------------------------------------------------------------- the driver interface
-    def configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str = "stream") -> None:
-        safety.check_sequence(self.name, sequence, probe)
+    def _configure(self, unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode) -> None:
         self._command(proto.CONFIGURE, proto.encode_settings(unit, sequence, probe, volumes, mode))
 
     def arm(self) -> None:
@@ -214,8 +212,8 @@ class UsbUnit(UnitDriver):
     def start(self) -> None:
         self._command(proto.START)
 
-    def read_block(self, timeout_s: float) -> Block | None:
-        return verified(self._with_retries(lambda: self._read_record(max(1, round(timeout_s * 1000)))))
+    def _read_block(self, timeout_s: float) -> Block | None:
+        return self._with_retries(lambda: self._read_record(max(1, round(timeout_s * 1000))))
 
     def stop(self) -> None:
         self._command(proto.STOP)

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from drivers.unit.interface import Block, DeviceLost, UnitError, UnitFault, UnitState, UnitStateError
-from drivers.unit.settings import MODES, ProbeSettings, SequenceSettings, UnitSettings
+from drivers.unit.settings import MODES, LinkMode, ProbeSettings, SequenceSettings, UnitSettings
 
 # Placeholder identity (pid.codes test VID): set these to the firmware's.
 VENDOR_ID = 0x1209
@@ -69,7 +69,7 @@ class ProtocolError(UnitError):
 
 
 # --------------------------------------------------------------------------- commands
-def encode_settings(unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: str) -> bytes:
+def encode_settings(unit: UnitSettings, sequence: SequenceSettings, probe: ProbeSettings, volumes: int, mode: LinkMode) -> bytes:
     data = json.dumps({"unit": asdict(unit), "sequence": asdict(sequence), "probe": asdict(probe), "volumes": volumes, "mode": mode}, separators=(",", ":")).encode()
     if len(data) > MAX_CONTROL_DATA:
         raise ProtocolError(f"unit {unit.name}: settings of {len(data)} bytes exceed one control transfer")

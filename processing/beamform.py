@@ -266,57 +266,75 @@ def _axes(grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return xs, ys, zs
 
 
-def das_beamform(
-    iq: np.ndarray,
-    fs_iq_hz: float,
-    t0_s: float,
-    center_frequency_hz: float,
-    sound_speed_m_s: float,
-    element_pos_m: np.ndarray,
-    directions: np.ndarray,
-    grid: VolumeGrid,
-    f_number: float = DEFAULT_F_NUMBER,
-    backend: str = "auto",
-    transmit: TransmitTiming | None = None,
-) -> np.ndarray:
-    """Compounded IQ volume complex64 [nx, ny, nz] (a host array) from IQ channel data
-    [n_tx, n_el, n_iq] (host or, for ``cuda``, device).
+@dataclass(frozen=True, eq=False)
+class BeamformGeometry:
+    """Everything a beamformer needs besides the channel data, SI units: the elements
+    [n_el, 3] m and the transmits' unit directions [n_tx, 3] (SPEC section 3), the RF's
+    rate and first sample time, the carrier and the sound speed, the grid, the receive
+    f-number (the aperture at depth z is a disc of diameter z / F around the voxel,
+    tapered smoothly to its rim), the transmit timing (None: the ideal plane wave) and
+    the demodulator's decimation. Built once per session (``acquisition.session.pipeline``)
+    and handed to the CPU and GPU beamformers whole."""
 
-    ``f_number``: the receive aperture at depth z is a disc of diameter z / F around the
-    voxel, tapered smoothly to its rim. ``transmit``: when each transmit's wave reaches
-    each voxel (e.g. :meth:`TransmitTiming.finite_aperture`); None: the ideal plane wave.
-    """
-    if iq.shape[:2] != (len(directions), len(element_pos_m)):
-        raise ValueError(f"iq: shape {iq.shape} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
-    if f_number <= 0:
-        raise ValueError(f"f_number: must be positive, got {f_number}")
-    xs, ys, zs = _axes(grid)
-    transmit = (transmit or TransmitTiming.plane(len(directions), grid)).check(len(directions), grid)
+    element_pos_m: np.ndarray
+    directions: np.ndarray
+    grid: VolumeGrid
+    fs_hz: float
+    t0_s: float
+    center_frequency_hz: float
+    sound_speed_m_s: float
+    f_number: float = DEFAULT_F_NUMBER
+    transmit: TransmitTiming | None = None
+    decimation: int = DEFAULT_DECIMATION
+
+    def __post_init__(self):
+        if self.f_number <= 0:
+            raise ValueError(f"f_number: must be positive, got {self.f_number}")
+        _axes(self.grid)  # every voxel below the array
+        object.__setattr__(self, "transmit", (self.transmit or TransmitTiming.plane(self.n_tx, self.grid)).check(self.n_tx, self.grid))
+
+    @property
+    def n_tx(self) -> int:
+        return len(self.directions)
+
+    @property
+    def n_el(self) -> int:
+        return len(self.element_pos_m)
+
+    @property
+    def fs_iq_hz(self) -> float:
+        return self.fs_hz / self.decimation
+
+    def kernel_arrays(self, dtype) -> tuple[np.ndarray, ...]:
+        """(elements, directions, transmit delay, transmit phase, x, y, z axes), contiguous
+        ``dtype``: the kernels' array arguments, in their order."""
+        arrays = (self.element_pos_m, self.directions, self.transmit.delay_s, self.transmit.phase_turns, *_axes(self.grid))
+        return tuple(np.ascontiguousarray(a, dtype) for a in arrays)
+
+    def kernel_scalars(self) -> tuple[float, ...]:
+        """(t0, IQ rate, carrier, 1 / c, half aperture per unit depth): the kernels' scalars."""
+        return (float(self.t0_s), self.fs_iq_hz, float(self.center_frequency_hz), 1.0 / self.sound_speed_m_s, 1.0 / (2.0 * self.f_number))
+
+    def check_block(self, shape: tuple[int, ...], what: str = "block") -> None:
+        if tuple(shape[:2]) != (self.n_tx, self.n_el):
+            raise ValueError(f"{what}: shape {tuple(shape)} does not match {self.n_tx} transmits x {self.n_el} elements")
+
+
+def das_beamform(iq: np.ndarray, geometry: BeamformGeometry, backend: str = "auto") -> np.ndarray:
+    """Compounded IQ volume complex64 [nx, ny, nz] (a host array) from IQ channel data
+    [n_tx, n_el, n_iq] at ``geometry.fs_iq_hz`` (host or, for ``cuda``, device)."""
+    geometry.check_block(iq.shape, "iq")
     if resolve_backend(backend) == ComputeBackend.CUDA:
         from processing import beamform_cuda
 
-        return beamform_cuda.das(iq, element_pos_m, directions, transmit.delay_s, transmit.phase_turns, xs, ys, zs, t0_s, fs_iq_hz, center_frequency_hz, 1.0 / sound_speed_m_s, 1.0 / (2.0 * f_number))
+        return beamform_cuda.das(iq, geometry)
     iq = np.asarray(iq)
-    out_re = np.empty(grid.shape, np.float32)
-    out_im = np.empty(grid.shape, np.float32)
-    _das(
-        np.ascontiguousarray(iq.real, np.float32),
-        np.ascontiguousarray(iq.imag, np.float32),
-        np.ascontiguousarray(element_pos_m, np.float64),
-        np.ascontiguousarray(directions, np.float64),
-        np.ascontiguousarray(transmit.delay_s, np.float32),
-        np.ascontiguousarray(transmit.phase_turns, np.float32),
-        xs,
-        ys,
-        zs,
-        float(t0_s),
-        float(fs_iq_hz),
-        float(center_frequency_hz),
-        1.0 / sound_speed_m_s,
-        1.0 / (2.0 * f_number),
-        out_re,
-        out_im,
-    )
+    out_re = np.empty(geometry.grid.shape, np.float32)
+    out_im = np.empty(geometry.grid.shape, np.float32)
+    el, dirs, tx_delay, tx_phase, xs, ys, zs = geometry.kernel_arrays(np.float64)
+    tx_delay, tx_phase = (np.ascontiguousarray(a, np.float32) for a in (tx_delay, tx_phase))
+    re, im = (np.ascontiguousarray(part, np.float32) for part in (iq.real, iq.imag))
+    _das(re, im, el, dirs, tx_delay, tx_phase, xs, ys, zs, *geometry.kernel_scalars(), out_re, out_im)
     return (out_re + 1j * out_im).astype(np.complex64)
 
 
@@ -328,84 +346,34 @@ class BlockBeamformer:
     its IQ never leaving the device. ``staging`` is where a caller may assemble the next
     block to save a copy (a pinned host buffer on a GPU; None on the CPU)."""
 
-    def __init__(
-        self,
-        block_shape: tuple[int, int, int],
-        fs_hz: float,
-        t0_s: float,
-        center_frequency_hz: float,
-        sound_speed_m_s: float,
-        element_pos_m: np.ndarray,
-        directions: np.ndarray,
-        grid: VolumeGrid,
-        f_number: float = DEFAULT_F_NUMBER,
-        backend: str = "auto",
-        dtype=np.int16,
-        decimation: int = DEFAULT_DECIMATION,
-        transmit: TransmitTiming | None = None,
-    ):
-        if tuple(block_shape[:2]) != (len(directions), len(element_pos_m)):
-            raise ValueError(f"block: shape {tuple(block_shape)} does not match {len(directions)} transmits x {len(element_pos_m)} elements")
-        if f_number <= 0:
-            raise ValueError(f"f_number: must be positive, got {f_number}")
+    def __init__(self, block_shape: tuple[int, int, int], geometry: BeamformGeometry, backend: str = "auto", dtype=np.int16):
+        geometry.check_block(block_shape)
+        self.geometry = geometry
         self.backend = resolve_backend(backend)
-        self.transmit = (transmit or TransmitTiming.plane(len(directions), grid)).check(len(directions), grid)
-        self.geometry = (fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, decimation)
         self.staging = None
         self._device = None
         if self.backend == ComputeBackend.CUDA:
             from processing import beamform_cuda
 
-            xs, ys, zs = _axes(grid)
-            mixer = demodulation_mixer(block_shape[-1], fs_hz, center_frequency_hz, t0_s)
-            taps = demodulation_taps(decimation)
-            self._device = beamform_cuda.DeviceBeamformer(
-                tuple(block_shape),
-                dtype,
-                mixer,
-                taps,
-                decimation,
-                element_pos_m,
-                directions,
-                self.transmit.delay_s,
-                self.transmit.phase_turns,
-                xs,
-                ys,
-                zs,
-                t0_s,
-                fs_hz / decimation,
-                center_frequency_hz,
-                1.0 / sound_speed_m_s,
-                1.0 / (2.0 * f_number),
-            )
+            g = geometry
+            mixer = demodulation_mixer(block_shape[-1], g.fs_hz, g.center_frequency_hz, g.t0_s)
+            self._device = beamform_cuda.DeviceBeamformer(tuple(block_shape), dtype, mixer, demodulation_taps(g.decimation), g)
             self.staging = self._device.staging
 
     def __call__(self, rf: np.ndarray) -> np.ndarray:
         """The compounded IQ volume complex64 [nx, ny, nz] (a host array) of one block."""
         if self._device is not None:
             return self._device(rf)
-        fs_hz, t0_s, f0, c, el, dirs, grid, f_number, decimation = self.geometry
-        iq, fs_iq = rf_to_iq(rf, fs_hz, f0, t0_s, decimation, backend=self.backend)
-        return das_beamform(iq, fs_iq, t0_s, f0, c, el, dirs, grid, f_number, self.backend, self.transmit)
+        g = self.geometry
+        iq, _ = rf_to_iq(rf, g.fs_hz, g.center_frequency_hz, g.t0_s, g.decimation, backend=self.backend)
+        return das_beamform(iq, g, self.backend)
 
 
-def beamform_rf(
-    rf: np.ndarray,
-    fs_hz: float,
-    t0_s: float,
-    center_frequency_hz: float,
-    sound_speed_m_s: float,
-    element_pos_m: np.ndarray,
-    directions: np.ndarray,
-    grid: VolumeGrid,
-    f_number: float = DEFAULT_F_NUMBER,
-    backend: str = "auto",
-    transmit: TransmitTiming | None = None,
-) -> np.ndarray:
+def beamform_rf(rf: np.ndarray, geometry: BeamformGeometry, backend: str = "auto") -> np.ndarray:
     """One block's RF [n_tx, n_el, n_samples] to its compounded IQ volume (a
     :class:`BlockBeamformer` for one block; a session's blocks should share one)."""
     dtype = rf.dtype if rf.dtype in (np.int16, np.float32) else np.float32
-    return BlockBeamformer(rf.shape, fs_hz, t0_s, center_frequency_hz, sound_speed_m_s, element_pos_m, directions, grid, f_number, backend, dtype, transmit=transmit)(rf)
+    return BlockBeamformer(rf.shape, geometry, backend, dtype)(rf)
 
 
 def bmode_db(volume_iq: np.ndarray) -> np.ndarray:

@@ -18,10 +18,14 @@ Imported only when the ``cuda`` backend is used: numba-cuda is the optional
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from numba import cuda
+
+if TYPE_CHECKING:
+    from processing.beamform import BeamformGeometry
 
 MAX_TX = 32  # transmit delays and phases live in per-thread local arrays
 THREADS = 128
@@ -170,18 +174,18 @@ def rf_to_iq(rf, mixer: np.ndarray, taps: np.ndarray, decimation: int):
     return out.reshape(*rf.shape[:-1], out.shape[1])
 
 
-def _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> list:
-    return [np.float32(v) for v in (t0_s, fs_iq, f0, inv_c, half_aperture_per_z)]
+def _scalars(geometry: BeamformGeometry) -> list:
+    return [np.float32(v) for v in geometry.kernel_scalars()]
 
 
-def das(iq, el_pos, dirs, tx_delay, tx_phase, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z) -> np.ndarray:
+def das(iq, geometry: BeamformGeometry) -> np.ndarray:
     """The compounded volume complex64 [nx, ny, nz] (host array) from IQ [n_tx, n_el, n_iq]
     (host, or on the device from :func:`rf_to_iq`)."""
     if iq.shape[0] > MAX_TX:
         raise ValueError(f"iq: {iq.shape[0]} transmits, the cuda backend handles at most {MAX_TX}")
-    out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
-    args = [_to_kernel(iq, np.complex64), *(_to_kernel(a, np.float32) for a in (el_pos, dirs, tx_delay, tx_phase, xs, ys, zs))]
-    _das_kernel[_blocks(out.size // 2), THREADS](*args, *_scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z), out)
+    out = cuda.device_array((*geometry.grid.shape, 2), np.float32)
+    args = [_to_kernel(iq, np.complex64), *(cuda.to_device(a) for a in geometry.kernel_arrays(np.float32))]
+    _das_kernel[_blocks(out.size // 2), THREADS](*args, *_scalars(geometry), out)
     return np.ascontiguousarray(out.copy_to_host().view(np.complex64)[..., 0])
 
 
@@ -197,8 +201,9 @@ class DeviceBeamformer:
     saves one host copy. Not thread-safe (one block at a time, as the processing node's
     worker calls it)."""
 
-    def __init__(self, block_shape: tuple[int, int, int], dtype, mixer, taps, decimation: int, el_pos, dirs, tx_delay, tx_phase, xs, ys, zs, t0_s, fs_iq, f0, inv_c, half_aperture_per_z):
+    def __init__(self, block_shape: tuple[int, int, int], dtype, mixer, taps, geometry: BeamformGeometry):
         n_tx, n_el, n_samples = block_shape
+        decimation = geometry.decimation
         if n_tx > MAX_TX:
             raise ValueError(f"block: {n_tx} transmits, the cuda backend handles at most {MAX_TX}")
         self.decimation = decimation
@@ -206,11 +211,11 @@ class DeviceBeamformer:
         self.staging = cuda.pinned_array(block_shape, dtype)
         self._block = cuda.device_array((n_tx * n_el, n_samples), dtype)
         self._iq = cuda.device_array((n_tx * n_el, -(-n_samples // decimation)), np.complex64)
-        self._out = cuda.device_array((len(xs), len(ys), len(zs), 2), np.float32)
+        self._out = cuda.device_array((*geometry.grid.shape, 2), np.float32)
         self._host_out = cuda.pinned_array(self._out.shape, np.float32)
         self._mixer, self._taps = cuda.to_device(mixer), cuda.to_device(taps)
-        self._geometry = [cuda.to_device(np.ascontiguousarray(a, np.float32)) for a in (el_pos, dirs, tx_delay, tx_phase, xs, ys, zs)]
-        self._scalars = _scalars(t0_s, fs_iq, f0, inv_c, half_aperture_per_z)
+        self._geometry = [cuda.to_device(a) for a in geometry.kernel_arrays(np.float32)]
+        self._scalars = _scalars(geometry)
 
     def __call__(self, rf) -> np.ndarray:
         """The compounded volume complex64 [nx, ny, nz] of one block [n_tx, n_el, n]."""

@@ -10,7 +10,7 @@ from acquisition.config import builtin_config_path, load_config
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.backends import cuda_available, cuda_emulated, resolve_backend
-from processing.beamform import BlockBeamformer, TransmitTiming, VolumeGrid, das_beamform, rf_to_iq
+from processing.beamform import BeamformGeometry, BlockBeamformer, TransmitTiming, VolumeGrid, das_beamform, rf_to_iq
 
 C, F0 = 1540.0, 3.7e6
 WAVELENGTH = C / F0
@@ -43,7 +43,9 @@ def beamform(cfg, iq, fs_iq, seq, grid, f_number=1.0, backend="cpu"):
     """With the simulator's transmit: the finite aperture's (the beamformer's default model)."""
     el = cfg.probe.element_positions()
     transmit = TransmitTiming.finite_aperture(grid, seq.directions(), el, seq.sound_speed_m_s, seq.center_frequency_hz, seq.pulse_cycles, cfg.probe.element_width_m)
-    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid, f_number, backend, transmit)
+    geometry = BeamformGeometry(el, seq.directions(), grid, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, f_number, transmit)
+    assert geometry.fs_iq_hz == fs_iq
+    return das_beamform(iq, geometry, backend)
 
 
 def random_timing(n_tx: int, grid: VolumeGrid, seed: int) -> TransmitTiming:
@@ -121,7 +123,7 @@ def test_fast_beamformer_matches_the_numpy_reference(paper, backend):
     xs, ys, zs = grid.axes()
     pts = np.array([(x, y, z) for x in xs for y in ys for z in zs])
     for transmit in (None, random_timing(seq.n_tx, grid, 6)):
-        fast = das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), grid, 1.0, backend, transmit)
+        fast = das_beamform(iq, BeamformGeometry(el, seq.directions(), grid, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, C, 1.0, transmit), backend)
         timing = {} if transmit is None else {"delay": transmit.delay_s.reshape(seq.n_tx, -1).astype(np.float64), "phase": transmit.phase_turns.reshape(seq.n_tx, -1).astype(np.float64)}
         ref = reference_das(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, C, el, seq.directions(), pts, 1.0, **timing).reshape(grid.shape)
         assert np.max(np.abs(fast - ref)) / np.max(np.abs(ref)) < 1e-3
@@ -231,9 +233,8 @@ def test_blocks_beamformed_on_the_device_equal_the_cpus(paper):
     second = np.roll(first, 7, axis=-1)  # another block: each echo 7 samples later
     el = paper.probe.element_positions()[sel]
     grid = VolumeGrid.spanning((0.0008, 0.0012), (-0.0002, 0.0002), (0.0155, 0.0165), (2, 2, 3))
-    args = (first.shape, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid)
-    transmit = random_timing(seq.n_tx, grid, 7)
-    device, cpu = BlockBeamformer(*args, backend="cuda", transmit=transmit), BlockBeamformer(*args, backend="cpu", transmit=transmit)
+    geometry = BeamformGeometry(el, seq.directions(), grid, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, transmit=random_timing(seq.n_tx, grid, 7))
+    device, cpu = BlockBeamformer(first.shape, geometry, backend="cuda"), BlockBeamformer(first.shape, geometry, backend="cpu")
     assert device.staging is not None and cpu.staging is None
     on_device = [device(first)]
     device.staging[...] = second

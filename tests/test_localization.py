@@ -12,7 +12,7 @@ from acquisition.config import builtin_config_path, load_config, shipped_calibra
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing import acoustics
-from processing.beamform import TransmitTiming, VolumeGrid, das_beamform, rf_to_iq
+from processing.beamform import BeamformGeometry, TransmitTiming, VolumeGrid, das_beamform, rf_to_iq
 from processing.calibration import Calibration
 from processing.localization import (
     DEFAULT_THRESHOLD,
@@ -73,7 +73,9 @@ def beamform(cfg, iq, fs_iq, grid):
     """With the finite aperture's transmit timing, as the pipeline's (and the simulator's) own."""
     seq, el = cfg.sequence, cfg.probe.element_positions()
     transmit = TransmitTiming.finite_aperture(grid, seq.directions(), el, seq.sound_speed_m_s, seq.center_frequency_hz, seq.pulse_cycles, cfg.probe.element_width_m)
-    return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, seq.directions(), grid, transmit=transmit)
+    geometry = BeamformGeometry(el, seq.directions(), grid, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, transmit=transmit)
+    assert geometry.fs_iq_hz == fs_iq
+    return das_beamform(iq, geometry)
 
 
 # the shipped calibration (measured on the simulated point phantom) for these linear

@@ -26,7 +26,7 @@ from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute
 from drivers.unit.settings import ProbeSettings, SequenceSettings
 from processing import clutter, localization, motion
 from processing.acoustics import TransmitModel
-from processing.beamform import BlockBeamformer, TransmitTiming, VolumeGrid, bmode_db
+from processing.beamform import BeamformGeometry, BlockBeamformer, TransmitTiming, VolumeGrid, bmode_db
 from processing.calibration import Calibration
 from processing.transforms import apply_pose, invert_pose
 from recordings import tables
@@ -100,6 +100,23 @@ def _finite_aperture_timing(probe: ProbeSettings, seq: SequenceSettings, grid: V
     return TransmitTiming.finite_aperture(grid, seq.directions(), probe.element_positions(), seq.sound_speed_m_s, seq.center_frequency_hz, seq.pulse_cycles, probe.element_width_m)
 
 
+def beamform_geometry(cfg: SessionConfig, grid: VolumeGrid) -> BeamformGeometry:
+    """The session's beamforming geometry on ``grid``: its probe, sequence, receive window,
+    ``processing.f_number`` and ``processing.transmit_model``."""
+    seq = cfg.sequence
+    return BeamformGeometry(
+        element_pos_m=cfg.probe.element_positions(),
+        directions=seq.directions(),
+        grid=grid,
+        fs_hz=seq.fs_hz,
+        t0_s=seq.t0_s,
+        center_frequency_hz=seq.center_frequency_hz,
+        sound_speed_m_s=seq.sound_speed_m_s,
+        f_number=cfg.processing.f_number,
+        transmit=transmit_timing(cfg, grid),
+    )
+
+
 class Pipeline:
     """Feed volumes with :meth:`volume`; localizations come out per ensemble."""
 
@@ -108,19 +125,8 @@ class Pipeline:
         self.grid = processing_grid(cfg)
         seq = cfg.sequence
         # "auto" settled once, a missing GPU said at once, a GPU's buffers made once
-        self.beamformer = BlockBeamformer(
-            (seq.n_tx, len(cfg.probe.elements), seq.n_samples),
-            seq.fs_hz,
-            seq.t0_s,
-            seq.center_frequency_hz,
-            seq.sound_speed_m_s,
-            cfg.probe.element_positions(),
-            seq.directions(),
-            self.grid,
-            cfg.processing.f_number,
-            compute_backend(cfg, backend),
-            transmit=transmit_timing(cfg, self.grid),
-        )
+        block_shape = (seq.n_tx, len(cfg.probe.elements), seq.n_samples)
+        self.beamformer = BlockBeamformer(block_shape, beamform_geometry(cfg, self.grid), compute_backend(cfg, backend))
         self.backend = self.beamformer.backend
         self.tracker: motion.MotionTracker | None = None
         self.motion_grid = motion_grid(cfg)

@@ -51,7 +51,7 @@ from drivers.sim.simulator import SessionPhysics
 from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
 from processing.backends import backend_description, resolve_backend
-from processing.beamform import DEFAULT_DECIMATION, BlockBeamformer, VolumeGrid, das_beamform, demodulation_mixer, rf_to_iq
+from processing.beamform import DEFAULT_DECIMATION, BeamformGeometry, BlockBeamformer, VolumeGrid, das_beamform, demodulation_mixer, rf_to_iq
 
 TARGETS = ((0.0, 0.0, 0.02), (0.003, -0.002, 0.015), (-0.004, 0.003, 0.026))
 PYMUST_TARGET, PYMUST_ROWS = 1, 8  # off axis, so a steering error would move its peak
@@ -99,13 +99,14 @@ def main(argv=None) -> dict:
     grid = VolumeGrid.spanning((-7.2e-3, 7.2e-3), (-7.2e-3, 7.2e-3), (10e-3, 30e-3), tuple(args.grid))
     xs, ys, zs = grid.axes()
     work = grid.shape[0] * grid.shape[1] * grid.shape[2] * len(el) * len(dirs)
+    geometry = BeamformGeometry(el, dirs, grid, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s)
 
     def ours():
-        return das_beamform(iq, fs_iq, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, dirs, grid, backend=args.backend)
+        return das_beamform(iq, geometry, backend=args.backend)
 
     # demodulation included, through one BlockBeamformer (on a GPU its device buffers and
     # pinned staging made once): what the processing node pays per volume
-    per_block = BlockBeamformer(block.shape, seq.fs_hz, seq.t0_s, seq.center_frequency_hz, seq.sound_speed_m_s, el, dirs, grid, backend=args.backend)
+    per_block = BlockBeamformer(block.shape, geometry, backend=args.backend)
 
     def ours_from_rf():
         return per_block(block)
@@ -181,14 +182,14 @@ def _vbeam(cfg, phys, grid: VolumeGrid, runs: int):
 
     from acquisition.runtime import messages  # here, not above: the GPU check runs without zenoh and mcap
     from acquisition.tools.export import array_geometry
-    from drivers.unit.interface import Block
+    from drivers.unit.interface import Block, crc32
     from recordings.export import export_uff
 
     seq = cfg.sequence
     data = phys.render(0)
     frames = []
     for u in cfg.units:
-        block = Block(u.name, 0, 0, tuple(range(seq.n_tx)), (0,) * seq.n_tx, (0,) * seq.n_tx, seq.fs_hz, seq.t0_s, data[u.name], 0)
+        block = Block(u.name, 0, 0, tuple(range(seq.n_tx)), (0,) * seq.n_tx, (0,) * seq.n_tx, seq.fs_hz, seq.t0_s, data[u.name], crc32(data[u.name]))  # as a unit sends it: the export checks it
         frames.append((f"ulaop/{cfg.name}/rf/{u.name}", messages.rf_frame(messages.common_header("rf", cfg.name, 0, 0), block)))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.uff"

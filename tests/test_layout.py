@@ -95,3 +95,37 @@ def test_an_installed_package_holds_every_subpackage():
     found = set(find_packages(where=str(REPO), include=include))
     on_disk = {".".join(p.parent.relative_to(REPO).parts) for top in FIRST_PARTY for p in (REPO / top).rglob("__init__.py")}
     assert on_disk and on_disk <= found, sorted(on_disk - found)
+
+
+MAX_MODULE_LINES = 400  # in acquisition/: a module a newcomer reads in one sitting
+MAX_FUNCTION_LINES = 60  # of code: docstrings, comments and blank lines aside
+
+
+def _is_kernel(fn: ast.FunctionDef) -> bool:
+    """A numba kernel (``@nb.njit``, ``@cuda.jit``, ...): its loops stay whole, for speed."""
+    names = {getattr(d.func if isinstance(d, ast.Call) else d, "attr", None) or getattr(d.func if isinstance(d, ast.Call) else d, "id", None) for d in fn.decorator_list}
+    return bool(names & {"njit", "jit", "vectorize", "guvectorize"})
+
+
+def function_code_lines(fn: ast.FunctionDef, lines: list[str]) -> int:
+    body = fn.body[1:] if isinstance(fn.body[0], ast.Expr) and isinstance(getattr(fn.body[0], "value", None), ast.Constant) else fn.body
+    spanned = {n for stmt in body for n in range(stmt.lineno, stmt.end_lineno + 1)}
+    return sum(1 for n in spanned if lines[n - 1].strip() and not lines[n - 1].lstrip().startswith("#"))
+
+
+def test_no_acquisition_module_outgrows_a_sitting():
+    long = {str(p.relative_to(REPO)): n for p in sorted((REPO / "acquisition").rglob("*.py")) if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES}
+    assert not long, long
+
+
+def test_no_function_outgrows_a_screen():
+    long = {}
+    for top in FIRST_PARTY:
+        for path in sorted((REPO / top).rglob("*.py")):
+            text = path.read_text()
+            for fn in ast.walk(ast.parse(text)):
+                if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) and not _is_kernel(fn):
+                    n = function_code_lines(fn, text.splitlines())
+                    if n > MAX_FUNCTION_LINES:
+                        long[f"{path.relative_to(REPO)}:{fn.name}"] = n
+    assert not long, long

@@ -38,76 +38,97 @@ def _receive_window(probe_settings: ProbeSettings, angles_rad, f0: float, cycles
 
 def validate(cfg: SessionConfig, source: str = "<config>") -> None:
     """Every rule that spans keys, in one place: run on a parsed file and on a config
-    rebuilt from a recording alike."""
+    rebuilt from a recording alike. The first rule broken raises its ConfigError."""
+    for rules in (_array_rules, _steering_rules, _processing_rules, _timing_rules):
+        problem = rules(cfg)
+        if problem is not None:
+            raise ConfigError(*problem, source)
 
-    def fail(key: str, message: str):
-        raise ConfigError(key, message, source)
 
-    probe_s, seq, units = cfg.probe, cfg.sequence, cfg.units
+def _array_rules(cfg: SessionConfig) -> tuple[str, str] | None:
+    """The probe's elements, and the two units' halves of them: (key, message) or None."""
+    probe_s, units = cfg.probe, cfg.units
     problem = _element_problem(probe_s.elements, N_ELEMENTS, probe_s.grid)
     if problem:
-        fail("probe.elements", problem)
+        return "probe.elements", problem
     if [u.name for u in units] != list(UNIT_NAMES):
-        fail("units", f"expected units A and B, got {[u.name for u in units]}")
+        return "units", f"expected units A and B, got {[u.name for u in units]}"
     for u in units:
         problem = _element_problem(u.elements, CHANNELS_PER_UNIT, probe_s.grid)
         if problem:
-            fail(f"units.{u.name}.elements", problem)
+            return f"units.{u.name}.elements", problem
     roles = [u.role for u in units]
-    if roles.count("master") != 1:
-        fail("units.B.role" if roles[0] == Role.MASTER else "units.A.role", f"exactly one unit must be the master, got roles {roles}")
+    if roles.count(Role.MASTER) != 1:
+        return "units.B.role" if roles[0] == Role.MASTER else "units.A.role", f"exactly one unit must be the master, got roles {roles}"
     for u in units:
         if u.is_master and (u.clock_offset_ns or u.clock_drift_ppm):
-            fail(f"units.{u.name}.clock_offset_ns", "the master's clock is the reference: offset and drift apply to the slave")
+            return f"units.{u.name}.clock_offset_ns", "the master's clock is the reference: offset and drift apply to the slave"
     shared = set(units[0].elements) & set(units[1].elements)
     if shared:
-        fail("units.B.elements", f"shares grid indices with units.A.elements: {sorted(shared)[:8]}")
+        return "units.B.elements", f"shares grid indices with units.A.elements: {sorted(shared)[:8]}"
     if set(units[0].elements) | set(units[1].elements) != set(probe_s.elements):
-        fail("units.B.elements", "units.A.elements and units.B.elements together must be exactly probe.elements")
+        return "units.B.elements", "units.A.elements and units.B.elements together must be exactly probe.elements"
+    return None
 
+
+def _steering_rules(cfg: SessionConfig) -> tuple[str, str] | None:
+    """At least one transmit, none steered past the grating-lobe limit of the pitch."""
+    probe_s, seq = cfg.probe, cfg.sequence
     if not seq.angles_rad:
-        fail("sequence.angles_deg", "needs at least one transmit")
+        return "sequence.angles_deg", "needs at least one transmit"
     sine_limit = acoustics.grating_lobe_free_sine(probe_s.pitch_m, seq.center_frequency_hz, seq.sound_speed_m_s)
     angle_limit = math.asin(min(1.0, max(0.0, sine_limit)))
     for i, (ax, ay) in enumerate(seq.angles_rad):
         if max(abs(ax), abs(ay)) > angle_limit:
-            fail(
+            return (
                 "sequence.angles_deg",
                 f"transmit {i} ({math.degrees(ax):g}, {math.degrees(ay):g}) deg steers beyond {math.degrees(angle_limit):.1f} deg, the grating-lobe limit of a {probe_s.pitch_m * 1e3:g} mm pitch at {seq.center_frequency_hz / 1e6:g} MHz",
             )
+    return None
 
+
+def _processing_rules(cfg: SessionConfig) -> tuple[str, str] | None:
+    """The processing box inside the imaged one, the motion grid no coarser than the
+    volume's, the clutter cut-off inside its ensemble."""
     proc, rx = cfg.processing, cfg.receive
     box = {"x": (-rx.half_width_m, rx.half_width_m), "y": (-rx.half_width_m, rx.half_width_m), "z": rx.depth_m}
     for axis, roi in zip("xyz", (proc.roi_x_m, proc.roi_y_m, proc.roi_z_m)):
         lo, hi = box[axis]
         if roi is not None and not (lo - 1e-9 <= roi[0] and roi[1] <= hi + 1e-9):
-            fail(f"processing.roi_{axis}_m", f"[{roi[0]:g}, {roi[1]:g}] m leaves the imaged box [{lo:g}, {hi:g}] m of [receive]")
+            return f"processing.roi_{axis}_m", f"[{roi[0]:g}, {roi[1]:g}] m leaves the imaged box [{lo:g}, {hi:g}] m of [receive]"
     if proc.motion_voxel_m is not None and any(m > v * (1 + 1e-9) for m, v in zip(proc.motion_voxel_m, proc.voxel_m)):
-        fail("processing.motion_voxel_m", f"{list(proc.motion_voxel_m)} m is coarser than processing.voxel_m = {list(proc.voxel_m)} m on some axis (it interpolates the volume, finer or equal)")
+        return "processing.motion_voxel_m", f"{list(proc.motion_voxel_m)} m is coarser than processing.voxel_m = {list(proc.voxel_m)} m on some axis (it interpolates the volume, finer or equal)"
     if proc.svd_cutoff is not None and proc.svd_cutoff[1] > proc.svd_ensemble:
-        fail("processing.svd_cutoff", f"{list(proc.svd_cutoff)} reaches past processing.svd_ensemble = {proc.svd_ensemble}")
+        return "processing.svd_cutoff", f"{list(proc.svd_cutoff)} reaches past processing.svd_ensemble = {proc.svd_ensemble}"
+    return None
 
+
+def _timing_rules(cfg: SessionConfig) -> tuple[str, str] | None:
+    """The sampling rate the master clock can make, the receive window of the depth, an
+    event inside the PRI, the probe's safety limits and a link mode that carries the data."""
+    probe_s, seq = cfg.probe, cfg.sequence
     fs = seq.fs_hz
     ratio = MASTER_CLOCK_HZ / fs
     if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
-        fail("receive.fs_hz", f"{fs:g} Hz is not 78.125 MHz divided by a whole number (78.125 MHz / {ratio:.4g})")
+        return "receive.fs_hz", f"{fs:g} Hz is not 78.125 MHz divided by a whole number (78.125 MHz / {ratio:.4g})"
     if fs < 2.0 * seq.center_frequency_hz:
-        fail("receive.fs_hz", f"{fs:g} Hz is below twice the centre frequency ({2 * seq.center_frequency_hz:g} Hz)")
+        return "receive.fs_hz", f"{fs:g} Hz is below twice the centre frequency ({2 * seq.center_frequency_hz:g} Hz)"
     if fs != cfg.receive.fs_hz:
-        fail("sequence.fs_hz", "differs from receive.fs_hz")
+        return "sequence.fs_hz", "differs from receive.fs_hz"
     window = _receive_window(probe_s, seq.angles_rad, seq.center_frequency_hz, seq.pulse_cycles, seq.sound_speed_m_s, cfg.receive)
     if (seq.t0_s, seq.n_samples) != window:
-        fail("sequence.n_samples", f"({seq.t0_s}, {seq.n_samples}) does not match the receive window {window} of receive.depth_m")
+        return "sequence.n_samples", f"({seq.t0_s}, {seq.n_samples}) does not match the receive window {window} of receive.depth_m"
     event = acoustics.event_duration_s(seq.directions(), probe_s.element_positions(), seq.sound_speed_m_s, seq.t0_s + seq.n_samples / fs)
     if event > 1.0 / seq.prf_hz:
-        fail(
+        return (
             "sequence.prf_hz",
             f"{seq.prf_hz:g} Hz is too high for receive.depth_m up to {cfg.receive.depth_m[1] * 1e3:g} mm: one event (round trip + firing delays) takes {event * 1e6:.1f} us, 1/PRF is {1e6 / seq.prf_hz:.1f} us (max {1.0 / event:.0f} Hz)",
         )
     problem = safety.sequence_problem(seq, probe_s)
     if problem:
-        fail(*problem)
+        return problem
     try:
         acquisition_mode(cfg)
     except ValueError as exc:
-        fail("link.mode", str(exc))
+        return "link.mode", str(exc)
+    return None

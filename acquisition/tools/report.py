@@ -133,59 +133,68 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
     gate = cfg.sequence.wavelength_m / 2
     grid = processing_grid(cfg)
     points = np.concatenate([loc[:, tables.LOC_REF] for loc in rec.loc.values()] + [np.zeros((0, 3))]).astype(np.float64)
+    _sr_figure(plt, points, superres.fine_grid(grid, cfg.processing.sr_voxel_m), cfg.processing.sr_voxel_m, out / "sr_mips.png")
+    _motion_figure(plt, rec, grid, cfg.sequence.n_tx / cfg.sequence.prf_hz, out / "motion.png")
+    per_vessel = {name: error_table(rec, gate, vid) for vid, name in (*VESSEL_NAMES.items(), (None, "all bubbles"))} if rec.truth and rec.loc else {}
+    rows = {name: table.row() for name, table in per_vessel.items()}
+    if per_vessel:
+        _errors_figure(plt, per_vessel, gate, out / "errors.png")
+    (out / "index.md").write_text(_index(path, cfg, rec, len(points), rows, gate, motion_error_um(rec, grid)))
+    return rows
 
-    # super-resolved volume of the corrected localizations
-    sr_grid = superres.fine_grid(grid, cfg.processing.sr_voxel_m)
-    density = superres.accumulate(points, sr_grid)
-    mips = superres.max_intensity_projections(density)
+
+def _sr_figure(plt, points: np.ndarray, sr_grid, sr_voxel_m: float, to: Path) -> None:
+    """The super-resolved volume of the corrected localizations, three MIPs."""
+    mips = superres.max_intensity_projections(superres.accumulate(points, sr_grid))
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     ext = [(a[0] * 1e3, a[-1] * 1e3) for a in sr_grid.axes()]
     for ax, (img, (h, v), title) in zip(axes, ((mips[1].T, (0, 2), "x-z (MIP over y)"), (mips[0].T, (1, 2), "y-z (MIP over x)"), (mips[2].T, (0, 1), "x-y (MIP over z)"))):
         ax.imshow(np.sqrt(img), cmap="hot", origin="upper", extent=(*ext[h], ext[v][1], ext[v][0]), aspect="auto")
         ax.set(xlabel="xyz"[h] + " [mm]", ylabel="xyz"[v] + " [mm]", title=title)
-    fig.suptitle(f"super-resolved: {len(points)} localizations, {cfg.processing.sr_voxel_m * 1e6:.0f} um voxels")
+    fig.suptitle(f"super-resolved: {len(points)} localizations, {sr_voxel_m * 1e6:.0f} um voxels")
     fig.tight_layout()
-    fig.savefig(out / "sr_mips.png", dpi=120)
+    fig.savefig(to, dpi=120)
     plt.close(fig)
 
-    # motion trace: displacement of the box's centre, estimated and true
+
+def _motion_figure(plt, rec: Recorded, grid, volume_period_s: float, to: Path) -> None:
+    """The displacement of the box's centre over time, estimated and true."""
     centre = np.array([*(0.5 * (a[0] + a[-1]) for a in grid.axes()), 1.0])
     fig, ax = plt.subplots(figsize=(8, 4))
-    dt = cfg.sequence.n_tx / cfg.sequence.prf_hz
     for mats, style, label in ((rec.truth_pose, "-", "true"), (rec.motion, "--", "estimated")):
         if not mats:
             continue
         vols = np.array(sorted(mats))
         moved = np.array([mats[v] @ centre for v in vols])[:, :3] - centre[:3]
         for i, colour in enumerate(("tab:blue", "tab:orange", "tab:green")):
-            ax.plot(vols * dt, moved[:, i] * 1e6, style, color=colour, label=f"{'xyz'[i]} {label}")
+            ax.plot(vols * volume_period_s, moved[:, i] * 1e6, style, color=colour, label=f"{'xyz'[i]} {label}")
     ax.set(xlabel="time [s]", ylabel="displacement of the box centre [um]", title="probe motion")
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    fig.savefig(out / "motion.png", dpi=120)
+    fig.savefig(to, dpi=120)
     plt.close(fig)
 
-    rows: dict[str, dict[str, float]] = {}
-    per_vessel = {}
-    if rec.truth and rec.loc:
-        for vid, name in (*VESSEL_NAMES.items(), (None, "all bubbles")):
-            per_vessel[name] = error_table(rec, gate, vid)
-            rows[name] = per_vessel[name].row()
-        fig, ax = plt.subplots(figsize=(6, 4))
-        named = [(n, t.errors_m * 1e6) for n, t in per_vessel.items() if t.errors_m.size]
-        ax.boxplot([e for _, e in named], tick_labels=[n for n, _ in named], showfliers=True)
-        ax.set(ylabel="localization error [um]", title=f"paired within lambda/2 = {gate * 1e6:.0f} um")
-        fig.tight_layout()
-        fig.savefig(out / "errors.png", dpi=120)
-        plt.close(fig)
-    est = motion_error_um(rec, grid)
+
+def _errors_figure(plt, per_vessel: dict, gate: float, to: Path) -> None:
+    """The paired localizations' errors, a box per vessel."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    named = [(n, t.errors_m * 1e6) for n, t in per_vessel.items() if t.errors_m.size]
+    ax.boxplot([e for _, e in named], tick_labels=[n for n, _ in named], showfliers=True)
+    ax.set(ylabel="localization error [um]", title=f"paired within lambda/2 = {gate * 1e6:.0f} um")
+    fig.tight_layout()
+    fig.savefig(to, dpi=120)
+    plt.close(fig)
+
+
+def _index(path: Path, cfg, rec: Recorded, n_points: int, rows: dict, gate: float, motion_error: tuple[float, float] | None) -> str:
+    """index.md: what was processed, the motion estimate's error, the table, the figures."""
     lines = [
         f"# ulaop report: `{path.name}` (session `{cfg.name}`)",
         "",
-        f"- {rec.processed} processed volumes, {len(rec.loc)} of them clutter-filtered and searched, {len(points)} localizations; motion correction: {cfg.processing.motion}",
+        f"- {rec.processed} processed volumes, {len(rec.loc)} of them clutter-filtered and searched, {n_points} localizations; motion correction: {cfg.processing.motion}",
     ]
-    if est is not None:
-        lines.append(f"- motion estimate vs truth (displacement over the box): RMS {est[0]:.1f} um, max {est[1]:.1f} um")
+    if motion_error is not None:
+        lines.append(f"- motion estimate vs truth (displacement over the box): RMS {motion_error[0]:.1f} um, max {motion_error[1]:.1f} um")
     if rows:
         lines += ["", "| bubbles | mean error [um] | 75th percentile [um] | max [um] | RMSE [um] | recall | precision | Jaccard | paired |", "|---|---|---|---|---|---|---|---|---|"]
         lines += [
@@ -197,8 +206,7 @@ def write_report(path: Path, out: Path) -> dict[str, dict[str, float]]:
             f"Pairing: one-to-one within lambda/2 = {gate * 1e6:.0f} um (Hungarian assignment on the distances); precision over all localizations, recall over the true bubbles of the row's vessel in processed volumes; Jaccard TP / (TP + FN + FP), FP every unpaired localization.",
         ]
     lines += ["", "![super-resolved MIPs](sr_mips.png)", "![motion](motion.png)"] + (["![errors](errors.png)"] if rows else [])
-    (out / "index.md").write_text("\n".join(lines) + "\n")
-    return rows
+    return "\n".join(lines) + "\n"
 
 
 def motion_error_um(rec: Recorded, grid) -> tuple[float, float] | None:

@@ -89,8 +89,8 @@ def _demodulate(rf, mixer, taps, decimation, out):
     the convolution. Each row is mixed once into a zero-padded copy split into its
     ``decimation`` phases (``phase[p][i] = b[i decimation + p - half]``), so that tap j
     reads phase j % decimation at offset j // decimation for every output at once: the
-    inner loop runs over the outputs, contiguous, and vectorises (3.1x the per-output dot
-    product it replaced, on 2 cores)."""
+    inner loop runs over the outputs, contiguous, and vectorises (a dot product per output
+    does not)."""
     rows, n = rf.shape
     n_out = out.shape[1]
     n_taps = taps.size

@@ -3,15 +3,15 @@
 Every "SPEC section N" (or "SPEC N", "SPEC section N.M", "SPEC section N/M") in the code,
 the tests and the docs must name a section heading of docs/spec.md, and the spec must list
 what the code defines: every verb and option of ``ulaop``, every frame kind and its header
-keys, the codec's rejection reasons, the keys, the ``/viz`` topics, the control commands
-and the event codes the nodes raise.
+keys, the codec's rejection reasons, the keys, the ``/viz`` topics, the control commands,
+every event code at its level and every node state (the members of their enums, both
+ways: nothing listed that the code does not define).
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
-import dataclasses
 import re
 from pathlib import Path
 
@@ -19,8 +19,10 @@ import pytest
 
 from acquisition.cli import build_parser
 from acquisition.nodes.control import COMMANDS
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, tables, topics
 from recordings.viz import VIZ_TOPICS
+from recordings.vocabulary import FrameKind
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "docs" / "spec.md"
@@ -176,7 +178,10 @@ def _row(table: str, name: str) -> str | None:
 
 
 def test_spec_lists_every_frame_kind_and_its_keys(spec):
+    assert list(frame.REQUIRED_KEYS) == list(FrameKind)
     kinds = _body(spec, "4.4")
+    listed = set(re.findall(r"^\| `(\w+)` \|", kinds, re.M))
+    assert listed == set(FrameKind), f"section 4.4 lists {sorted(listed - set(FrameKind))} that are no FrameKind"
     for kind, keys in frame.REQUIRED_KEYS.items():
         row = _row(kinds, kind)
         assert row is not None, f"docs/spec.md section 4.4 has no row for frame kind {kind!r}"
@@ -258,51 +263,7 @@ def test_spec_lists_every_control_command(spec):
         assert all(f"`{f}`" in control for f in fields)
 
 
-# ------------------------------------------------------------------ event codes
-LEVELS = ("info", "warning", "error")
-
-
-def _raised_codes() -> dict[str, set[str]]:
-    """Event code -> the levels it is raised at (empty: not known statically), from the
-    calls in the nodes and drivers: ``.event(level, code, ...)``, ``.report(level, code,
-    ...)``, ``.fail(code, ...)`` (error), ``SyncProblem(code, ...)`` and
-    ``._problem(code, ...)`` (warnings), and acquire's ``(code, message)`` failures."""
-    codes: dict[str, set[str]] = {}
-
-    def add(code, level=None):
-        for c in code if isinstance(code, list) else [code]:
-            if isinstance(c, str) and re.fullmatch(r"[a-z][a-z_]*", c):
-                codes.setdefault(c, set()).update({level} if level else set())
-
-    def constants(node) -> list | None:
-        """The string a node is, or the strings an ``a if x else b`` of them can be."""
-        if isinstance(node, ast.Constant):
-            return [node.value]
-        if isinstance(node, ast.IfExp):
-            body, orelse = constants(node.body), constants(node.orelse)
-            return body + orelse if body is not None and orelse is not None else None
-        return None
-
-    for d in ("acquisition", "drivers", "recordings"):
-        for path in sorted((ROOT / d).rglob("*.py")):
-            tree = ast.parse(path.read_text(encoding="utf-8"))
-            for node in ast.walk(tree):
-                if isinstance(node, ast.Call):
-                    name = getattr(node.func, "attr", None) or getattr(node.func, "id", None)
-                    args = [constants(a) for a in node.args[:2]]
-                    if name in ("event", "report") and len(args) == 2 and args[0] is not None and args[0][0] in LEVELS:
-                        add(args[1], args[0][0])
-                    elif name == "fail" and isinstance(node.func, ast.Attribute) and args and args[0] is not None:
-                        add(args[0], "error")
-                    elif name in ("SyncProblem", "_problem") and args and args[0] is not None:
-                        add(args[0], "warning")
-                elif "acquire" in path.parts and (isinstance(node, ast.Return) or (isinstance(node, ast.Assign) and [getattr(t, "id", None) for t in node.targets] == ["failure"])):
-                    value = node.value
-                    if isinstance(value, ast.Tuple) and len(value.elts) == 2 and isinstance(value.elts[0], ast.Constant) and isinstance(value.elts[1], (ast.JoinedStr, ast.Constant)):
-                        add(value.elts[0].value)
-    return codes
-
-
+# ------------------------------------------------------------------ event codes, node states
 def _code_table(spec: str) -> dict[str, str]:
     """Code -> the level cell of its row in section 10.3."""
     table = {}
@@ -314,41 +275,43 @@ def _code_table(spec: str) -> dict[str, str]:
     return table
 
 
-def test_spec_lists_every_event_code(spec):
-    raised = _raised_codes()
-    assert {"bad_frame", "recording_failed", "other_run", "node_error", "missed_trigger", "unit_lost", "unit_fault", "startup"} <= set(raised)
+def test_spec_lists_every_event_code_at_its_level(spec):
     table = _code_table(spec)
-    missing = sorted(set(raised) - set(table))
+    assert len(table) >= 40, f"only {len(table)} codes read from section 10.3: is the table parsed?"
+    missing = sorted(c for c in EventCode if c not in table)
     assert not missing, f"docs/spec.md section 10.3 does not list the event code(s) {missing}"
-    wrong = sorted(f"{code} ({level})" for code, levels in raised.items() for level in levels if level not in table[code])
+    unknown = sorted(set(table) - set(EventCode))
+    assert not unknown, f"docs/spec.md section 10.3 lists code(s) {unknown} that are not members of EventCode"
+    wrong = sorted(f"{c} ({c.level}, listed {table[c]})" for c in EventCode if table[c] != c.level)
     assert not wrong, f"docs/spec.md section 10.3 gives another level for {wrong}"
+
+
+def test_spec_lists_every_node_state(spec):
+    sentence = re.search(r"`state`(.*?)`counters`", _body(spec, "10.1"), re.S)
+    assert sentence is not None, "docs/spec.md section 10.1 has no `state` list before `counters`"
+    listed = set(re.findall(r"`([a-z ]+)`", sentence.group(1)))
+    assert listed == set(NodeState), f"section 10.1 lists {sorted(listed - set(NodeState))} that are no NodeState, lacks {sorted(set(NodeState) - listed)}"
 
 
 # ------------------------------------------------------------------ the config
 def _config_keys() -> set[str]:
-    """Every key the config parser reads: ``t.get("key", ...)`` (or ``r.get``), and every
-    field of a settings class it reads whole (``_settings(t, SimSettings)``), less the
-    fields it is given (a unit's ``name``)."""
-    import acquisition.config._reading as config
-
+    """Every key of the tables the config parser reads key by key (``t.get("key", ...)``
+    or ``r.get``): [session], [probe], [sequence], [receive], the contract a recording
+    states in full. The tables read field by field from a settings class are
+    docs/config.md's (tests/test_config.py): a new key of theirs is its field and its row
+    there."""
     tree = ast.parse((ROOT / "acquisition" / "config" / "_reading.py").read_text(encoding="utf-8"))
     keys = set()
     for node in ast.walk(tree):
-        if not isinstance(node, ast.Call):
-            continue
-        if getattr(node.func, "attr", None) == "get" and getattr(node.func.value, "id", None) in ("t", "r"):
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "get" and getattr(node.func.value, "id", None) in ("t", "r"):
             if node.args and isinstance(node.args[0], ast.Constant):
                 keys.add(node.args[0].value)
-        elif getattr(node.func, "id", None) == "_settings":
-            given = next((kw.value for kw in node.keywords if kw.arg == "given"), None)
-            skip = {k.value for k in given.keys} if isinstance(given, ast.Dict) else set()
-            keys |= {f.name for f in dataclasses.fields(getattr(config, node.args[1].id))} - skip
     return keys
 
 
 def test_spec_lists_every_config_key(spec):
     keys = _config_keys()
-    assert {"pitch_m", "prf_hz", "flush_interval_s", "stale_s", "tls_ca"} <= keys
+    assert {"name", "pitch_m", "prf_hz", "fs_hz", "depth_m", "angles_deg"} <= keys
     config = _body(spec, "7")
     missing = sorted(k for k in keys if not re.search(rf"(?<![\w.]){re.escape(k)}(?!\w)", config))
     assert not missing, f"docs/spec.md section 7 does not list the config key(s) {missing}"

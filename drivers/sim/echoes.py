@@ -158,7 +158,7 @@ def _convolve_rows(out: np.ndarray, impulses: np.ndarray, kernel: np.ndarray) ->
     """out[c, k] += sum_j kernel[j] * impulses[c, k + L - 1 - j] (a 'valid' convolution) of
     complex64 rows with a real kernel, on their interleaved real and imaginary floats: the
     reversed kernel's taps two floats apart (zeros between) serve both parts in one real
-    correlation, 2.4x faster than the complex loop it replaced."""
+    correlation, which vectorises where a complex loop does not."""
     taps = np.zeros(2 * len(kernel) - 1, np.float32)
     taps[0::2] = kernel[::-1]
     _correlate_rows(out.view(np.float32), impulses.view(np.float32), taps)

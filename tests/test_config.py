@@ -540,7 +540,7 @@ def test_bad_processing_settings_are_rejected_naming_the_key(validate, old, new,
 
 
 def test_processing_box_defaults_to_the_imaged_box_and_the_paper_box_holds_the_vessels():
-    from acquisition.session.pipeline import motion_grid, processing_grid
+    from acquisition.config import motion_grid, processing_grid
 
     quick = parse_config(shipped("quick"))
     g = processing_grid(quick)

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.config import load_config
+from acquisition.config import load_config, processing_grid
 from acquisition.runtime.status import DriverCounters, ProcessingCounters, RecorderCounters
-from acquisition.session.pipeline import processing_grid
+from acquisition.runtime.vocabulary import EventCode
 from acquisition.session.simulation import render
 from processing.backends import backend_description, resolve_backend
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames, read_metadata, repair
+from recordings.vocabulary import Level
 from tests.nodes import SessionWatch, free_endpoint, session_config, slow_config, ulaop, wait_until
 
 
@@ -190,8 +191,8 @@ def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(t
     info = inspect(out)
     assert not info.cut  # closed properly despite the loss
     events = [frame.decode(d).header for d in frames_by_topic(out).get(topics.event(session), [])]
-    lost = [e for e in events if e["code"] == "unit_lost"]
-    assert lost and lost[0]["level"] == "error"
+    lost = [e for e in events if e["code"] == EventCode.UNIT_LOST]
+    assert lost and lost[0]["level"] == Level.ERROR
     assert (lost[0]["stamp_ns"] / 1e9) - (time.time() - (time.monotonic() - t_kill)) < 2.0  # within 2 s of the kill
 
 
@@ -219,7 +220,7 @@ def test_a_corrupt_frame_on_the_wire_is_counted_reported_and_skipped(tmp_path, e
     got = frames_by_topic(out)
     assert topics.loc(session) not in got  # both bad frames skipped
     events = [frame.decode(d).header for d in got[topics.event(session)]]
-    assert [e["code"] for e in events].count("bad_frame") == 2  # the recorder said so, and kept running
+    assert [e["code"] for e in events].count(EventCode.BAD_FRAME) == 2  # the recorder said so, and kept running
     assert any(e["code"] == "t" for e in events)
 
 

@@ -7,7 +7,7 @@ the rules across keys (``_rules``), the figures a config implies (``_figures``),
 config a recording holds (:mod:`acquisition.config.recorded`).
 """
 
-from acquisition.config._figures import acquisition_mode, compute_backend, derived_figures, expected_recording_bytes, processing_box
+from acquisition.config._figures import acquisition_mode, compute_backend, derived_figures, expected_recording_bytes, motion_grid, processing_grid
 from acquisition.config._reading import load_config, load_network, parse_config
 from acquisition.config._rules import validate
 from acquisition.config._schema import (
@@ -65,7 +65,8 @@ __all__ = [
     "load_config",
     "load_network",
     "parse_config",
-    "processing_box",
+    "motion_grid",
+    "processing_grid",
     "resolve_config",
     "shipped_calibration",
     "validate",

@@ -8,6 +8,7 @@ from acquisition.config._tables import ConfigError
 from drivers.unit.settings import LinkMode
 from processing import acoustics
 from processing.backends import resolve_backend
+from processing.beamform import VolumeGrid
 
 if TYPE_CHECKING:
     from acquisition.config._schema import SessionConfig
@@ -53,14 +54,22 @@ def derived_figures(cfg: SessionConfig) -> dict[str, float]:
     }
 
 
-def processing_box(cfg: SessionConfig, voxel_m: tuple[float, float, float] | None = None) -> tuple[tuple[tuple[float, float], ...], tuple[int, int, int]]:
-    """The processing node's box: ((x0, x1), (y0, y1), (z0, z1)) in m, first and last voxel
-    centres, and its shape in voxels. ``[processing]``'s roi, by default the imaged box of
-    ``[receive]``, at ``voxel_m`` (default: ``[processing]``'s)."""
+def processing_grid(cfg: SessionConfig) -> VolumeGrid:
+    """The processing node's grid: ``[processing]``'s roi (default: the imaged box of
+    ``[receive]``), first and last voxel centres on its bounds, at ``voxel_m``."""
+    return _box_grid(cfg, cfg.processing.voxel_m)
+
+
+def motion_grid(cfg: SessionConfig) -> VolumeGrid:
+    """The same box at ``motion_voxel_m`` (default: the processing grid itself)."""
+    return _box_grid(cfg, cfg.processing.motion_voxel_m or cfg.processing.voxel_m)
+
+
+def _box_grid(cfg: SessionConfig, voxel_m: tuple[float, float, float]) -> VolumeGrid:
     p, rx = cfg.processing, cfg.receive
     bounds = (p.roi_x_m or (-rx.half_width_m, rx.half_width_m), p.roi_y_m or (-rx.half_width_m, rx.half_width_m), p.roi_z_m or rx.depth_m)
-    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, voxel_m or p.voxel_m))
-    return bounds, shape
+    shape = tuple(int(round((hi - lo) / d)) + 1 for (lo, hi), d in zip(bounds, voxel_m))
+    return VolumeGrid.spanning(*bounds, shape)
 
 
 # What a recording holds beyond the channel data. Upper bounds, without compression (noisy
@@ -85,6 +94,6 @@ def expected_recording_bytes(cfg: SessionConfig, volumes: int | None = None) -> 
     seq = cfg.sequence
     per_volume = len(cfg.units) * (seq.bytes_per_volume + RF_FRAME_OVERHEAD_BYTES + 64 * seq.n_tx) + SMALL_TOPICS_BYTES_PER_VOLUME
     if cfg.processing.enabled:
-        _, (nx, ny, nz) = processing_box(cfg)
+        nx, ny, nz = processing_grid(cfg).shape
         per_volume += 4 * nx * ny * nz + nz * nx + nz * ny + ny * nx + RESULT_FRAME_OVERHEAD_BYTES
     return int(volumes * per_volume + STATUS_BYTES_PER_S * volumes / seq.volume_rate_hz)

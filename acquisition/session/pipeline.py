@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute_backend, processing_box
+from acquisition.config import Clutter, MotionCorrection, SessionConfig, compute_backend, motion_grid, processing_grid
 from drivers.unit.settings import ProbeSettings, SequenceSettings
 from processing import clutter, localization, motion
 from processing.acoustics import TransmitModel
@@ -32,18 +32,6 @@ from processing.transforms import apply_pose, invert_pose
 from recordings import tables
 
 MIN_ENSEMBLE = 8  # a last, partial block shorter than this is not filtered (too few volumes to tell tissue from flow)
-
-
-def processing_grid(cfg: SessionConfig) -> VolumeGrid:
-    """The box of ``[processing]`` (default: the imaged box of ``[receive]``) at ``voxel_m``."""
-    bounds, shape = processing_box(cfg)
-    return VolumeGrid.spanning(*bounds, shape)
-
-
-def motion_grid(cfg: SessionConfig) -> VolumeGrid:
-    """The same box at ``motion_voxel_m`` (default: the processing grid itself)."""
-    bounds, shape = processing_box(cfg, cfg.processing.motion_voxel_m)
-    return VolumeGrid.spanning(*bounds, shape)
 
 
 def assemble_block(cfg: SessionConfig, halves: dict[str, np.ndarray], out: np.ndarray | None = None) -> np.ndarray:

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from acquisition.config import processing_grid
 from acquisition.config.recorded import recorded_config
-from acquisition.session.pipeline import processing_grid
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 from processing import superres
 from recordings import frame, tables, topics

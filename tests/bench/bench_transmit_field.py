@@ -19,8 +19,10 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from acquisition.config import load_config  # noqa: E402
-from acquisition.session.pipeline import processing_grid  # noqa: E402
+from acquisition.config import (
+    load_config,  # noqa: E402
+    processing_grid,  # noqa: E402
+)
 from acquisition.session.simulation import session_physics  # noqa: E402
 from processing import acoustics  # noqa: E402
 from processing.beamform import TransmitTiming  # noqa: E402

@@ -35,9 +35,12 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from acquisition.config import load_config  # noqa: E402
+from acquisition.config import (
+    load_config,  # noqa: E402
+    processing_grid,  # noqa: E402
+)
 from acquisition.config.recorded import recorded_config  # noqa: E402
-from acquisition.session.pipeline import Pipeline, processing_grid  # noqa: E402
+from acquisition.session.pipeline import Pipeline  # noqa: E402
 from acquisition.tools.calibrate import calibration_toml  # noqa: E402
 from acquisition.tools.report import error_table, motion_error_um, read_results  # noqa: E402
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y  # noqa: E402

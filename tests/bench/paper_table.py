@@ -18,9 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from acquisition.config import builtin_config_path
+from acquisition.config import builtin_config_path, processing_grid
 from acquisition.config.recorded import recorded_config
-from acquisition.session.pipeline import processing_grid
 from acquisition.tools.report import error_table, motion_error_um, read_results
 from drivers.sim.scenes import VESSEL_S, VESSEL_Y
 

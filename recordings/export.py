@@ -71,6 +71,7 @@ import pyuff_ustb as uff
 from recordings import frame as codec
 from recordings import tables
 from recordings.frame import FrameError
+from recordings.vocabulary import FrameKind
 
 CHANNEL_DATA = "channel_data"  # USTB's customary location of the channel data object
 ULAOP = "ulaop"
@@ -307,7 +308,7 @@ class _ChannelDataWriter:
     def add(self, topic: str, buf) -> None:
         fr = _decode(topic, buf)
         header = fr.header
-        if fr.kind != "rf":
+        if fr.kind != FrameKind.RF:
             raise ValueError(f"{topic}: a {fr.kind!r} frame among the rf frames (pass it in extra)")
         unit, volume = header["unit"], _count_key(header, "volume", topic)
         where = f"{topic} (unit {unit!r}, volume {volume})"
@@ -569,9 +570,9 @@ def _write_extras(hf: h5py.File, extra: Iterable[tuple[str, bytes]], geometry: A
     for topic, buf in extra:
         fr = _decode(topic, buf)
         kind, h = fr.kind, fr.header
-        if kind == "volume":
+        if kind == FrameKind.VOLUME:
             _append_volume(fr, topic, sink, grids, beamformed, hf, geometry)
-        elif kind == "motion":
+        elif kind == FrameKind.MOTION:
             volume = _count_key(h, "volume", topic)
             quality = h["quality"]
             if not isinstance(h["stage"], str) or not isinstance(quality, (int, float)) or isinstance(quality, bool):
@@ -581,12 +582,12 @@ def _write_extras(hf: h5py.File, extra: Iterable[tuple[str, bytes]], geometry: A
             sink("motion", "volume", np.int64, "1").append([volume], topic)
             sink("motion", "stage", h5py.string_dtype(), None).append(np.array([h["stage"]], dtype=object), topic)
             sink("motion", "quality", np.float64, "1").append([quality], topic)
-        elif kind == "loc":
+        elif kind == FrameKind.LOC:
             volume = _count_key(h, "volume", topic)
             table = _table(fr, len(tables.LOC_COLUMNS), topic)
             sink("loc", "points", np.float32, tables.LOC_UNITS, columns=_units_attr(tables.LOC_COLUMNS)).append(table, topic)
             sink("loc", "row_volume", np.int64, "1").append(np.full(len(table), volume), topic)
-        elif kind == "truth":
+        elif kind == FrameKind.TRUTH:
             volume = _count_key(h, "volume", topic)
             table = _table(fr, len(tables.TRUTH_COLUMNS), topic)
             matrix = _matrix(h, topic)[None]
@@ -594,7 +595,7 @@ def _write_extras(hf: h5py.File, extra: Iterable[tuple[str, bytes]], geometry: A
             sink("truth", "volume", np.int64, "1").append([volume], topic)
             sink("truth", "points", np.float32, tables.TRUTH_UNITS, columns=_units_attr(tables.TRUTH_COLUMNS)).append(table, topic)
             sink("truth", "row_volume", np.int64, "1").append(np.full(len(table), volume), topic)
-        elif kind == "config":
+        elif kind == FrameKind.CONFIG:
             if "config" not in root:  # a replayed session may repeat it; the first is kept
                 root.create_dataset("config", data=json.dumps(h["config"]), dtype=h5py.string_dtype())
         else:

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recordings.vocabulary import FrameKind
+
 try:
     # Same polynomial and value as zlib.crc32, about 10x faster: at 3.5 MB per rf frame
     # the CRC is most of the cost of a decode. Its crc32_combine gives the CRC of joined
@@ -51,15 +53,15 @@ ALLOWED_DTYPES = ("<i2", "<i4", "<f4", "<f8", "<c8")
 
 # Keys every frame carries, then the extra keys of each kind (SPEC section 4 table).
 COMMON_KEYS = ("kind", "session", "seq", "stamp_ns")
-REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
-    "config": ("config",),
-    "rf": ("unit", "volume", "event0", "tx_index", "trigger_ns", "unit_clock_ns", "fs_hz", "t0_s"),
-    "volume": ("volume", "mode", "origin_m", "spacing_m", "n_tx"),
-    "motion": ("volume", "matrix", "stage", "quality"),
-    "loc": ("volume",),
-    "truth": ("volume", "matrix"),
-    "status": ("node", "state", "counters", "rates"),
-    "event": ("level", "code", "message"),
+REQUIRED_KEYS: dict[FrameKind, tuple[str, ...]] = {
+    FrameKind.CONFIG: ("config",),
+    FrameKind.RF: ("unit", "volume", "event0", "tx_index", "trigger_ns", "unit_clock_ns", "fs_hz", "t0_s"),
+    FrameKind.VOLUME: ("volume", "mode", "origin_m", "spacing_m", "n_tx"),
+    FrameKind.MOTION: ("volume", "matrix", "stage", "quality"),
+    FrameKind.LOC: ("volume",),
+    FrameKind.TRUTH: ("volume", "matrix"),
+    FrameKind.STATUS: ("node", "state", "counters", "rates"),
+    FrameKind.EVENT: ("level", "code", "message"),
 }
 
 _FIXED = struct.Struct("<4sHHIIQ")  # magic, version, flags, H, CRC, P

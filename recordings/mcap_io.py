@@ -36,6 +36,7 @@ from recordings import topics as topic_names
 from recordings.frame import FrameError, decode, peek_header
 from recordings.mcap_writer import McapWriter, check_writer_args
 from recordings.record_file import open_record_file
+from recordings.vocabulary import FrameKind
 
 MiB = 1024 * 1024
 
@@ -612,7 +613,7 @@ def _seq_key(topic: str, header: dict) -> tuple:
     # Several nodes publish on the one event key, each counting its own seq. A frame's
     # fields can be anything that is JSON: only a string names a node.
     node = header.get("node")
-    if header.get("kind") == "event" and isinstance(node, str):
+    if header.get("kind") == FrameKind.EVENT and isinstance(node, str):
         return (topic, node)
     return (topic,)
 
@@ -645,7 +646,7 @@ class _Tally:
         if header["seq"] in seen:
             info.duplicated += 1
         seen.add(header["seq"])
-        if self.config is None and header["kind"] == "config":
+        if self.config is None and header["kind"] == FrameKind.CONFIG:
             self.config = _config_of(header["config"])
 
     def result(self) -> dict[str, TopicInfo]:

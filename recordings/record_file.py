@@ -5,10 +5,11 @@ Two ways to the disk, one interface (``write``, ``writev``, ``tell``, ``flush``,
 
 - :class:`DirectRecordFile`, where the file system takes ``O_DIRECT`` (ext4, xfs):
   the records are copied into page-aligned staging buffers and each full buffer goes to
-  the disk straight from there, by a writer thread, with no page-cache copy. The kernel's
-  copy of a buffered write from freshly received pages cost 1.0-1.6 CPU s/GB on the
-  2-core machine, the staging copy plus a direct write 0.3-0.45, at the same disk rate
-  (docs/benchmarks.md, issue 12): the recorder's CPU is what the publishers share.
+  the disk straight from there, by a writer thread, with no page-cache copy. A buffered
+  write of freshly received pages cost 0.9-1.6 CPU s/GB on the 2-core machine, the
+  staging copy plus a direct write 0.36-0.48, at about the same disk rate
+  (docs/benchmarks.md, "Why direct writes: the page-cache copy"): the recorder's CPU is
+  what the publishers share.
 - :class:`BufferedRecordFile` elsewhere (tmpfs, some network file systems): ``writev``
   through the page cache.
 

@@ -122,7 +122,7 @@ class DiskWatch:
     --------
     >>> watch = DiskWatch(out, expected_rate_bytes_s=2.4e9)  # doctest: +SKIP
     >>> signal = watch.update(writer.bytes_written, time.monotonic())  # doctest: +SKIP
-    >>> if signal is DiskSignal.LOW: node.event("warning", "disk_low", watch.describe())  # doctest: +SKIP
+    >>> if signal is DiskSignal.LOW: node.event(EventCode.DISK_LOW, watch.describe())  # doctest: +SKIP
     >>> if signal is DiskSignal.STOP: ...  # end the recording, close the file  # doctest: +SKIP
     """
 

@@ -57,6 +57,7 @@ import numpy as np
 from recordings import tables
 from recordings.frame import Frame
 from recordings.topics import VIZ_PREFIX
+from recordings.vocabulary import FrameKind, Level
 
 MIP_XZ = f"{VIZ_PREFIX}/mip/xz"
 MIP_YZ = f"{VIZ_PREFIX}/mip/yz"
@@ -118,8 +119,8 @@ PROBE_FRAME = "probe"
 PROBE_TRUTH_FRAME = "probe_truth"
 REFERENCE_FRAME = "reference"
 
-_LOG_LEVELS = {"info": fm.LogLevel.Info, "warning": fm.LogLevel.Warning, "error": fm.LogLevel.Error}
-_SILENT_KINDS = frozenset({"rf", "config"})
+_LOG_LEVELS = {Level.INFO: fm.LogLevel.Info, Level.WARNING: fm.LogLevel.Warning, Level.ERROR: fm.LogLevel.Error}
+_SILENT_KINDS = frozenset({FrameKind.RF, FrameKind.CONFIG})
 _EVENT_KEYS = frozenset({"kind", "session", "seq", "stamp_ns", "run", "level", "code", "message", "node"})
 
 
@@ -185,7 +186,7 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
     stamp_ns = frame.header["stamp_ns"]
     if kind in _SILENT_KINDS:
         return []
-    if kind == "volume":
+    if kind == FrameKind.VOLUME:
         if not (dynamic_range_db > 0 and math.isfinite(dynamic_range_db)):
             raise ValueError(f"viz: dynamic_range_db must be a positive number, got {dynamic_range_db!r}")
         volume, mode = _volume_db_source(frame), frame.header["mode"]
@@ -194,22 +195,22 @@ def viz_messages(frame: Frame, *, dynamic_range_db: float = DYNAMIC_RANGE_DB) ->
         if mode == "bmode":
             out.append(_voxel_grid(volume, frame.header, dynamic_range_db, stamp_ns))
         return out
-    if kind == "motion":
+    if kind == FrameKind.MOTION:
         return [_frame_transform(POSE, PROBE_FRAME, frame.header["matrix"], stamp_ns)]
-    if kind == "truth":
+    if kind == FrameKind.TRUTH:
         bubbles = _rows(frame, len(tables.TRUTH_COLUMNS))
         fields = ("x", "y", "z", "bubble_id", "vessel_id")  # the truth columns, as Foxglove names a point's
         return [
             _frame_transform(POSE_TRUTH, PROBE_TRUTH_FRAME, frame.header["matrix"], stamp_ns),
             _point_cloud(TRUTH_BUBBLES, bubbles, fields, stamp_ns),
         ]
-    if kind == "loc":
+    if kind == FrameKind.LOC:
         rows = _rows(frame, len(tables.LOC_COLUMNS))
         points = np.concatenate([rows[:, tables.LOC_REF], rows[:, tables.LOC_AMPLITUDE : tables.LOC_AMPLITUDE + 1]], axis=1)  # the 16-byte point
         return [_point_cloud(LOC, points, ("x", "y", "z", "amplitude"), stamp_ns)]
-    if kind == "event":
+    if kind == FrameKind.EVENT:
         return [_log(frame.header, stamp_ns), _event_json(frame.header, stamp_ns)]
-    if kind == "status":
+    if kind == FrameKind.STATUS:
         return [_status_json(frame.header, stamp_ns)]
     raise ValueError(f"viz: unknown frame kind {kind!r}")
 

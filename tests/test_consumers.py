@@ -22,6 +22,7 @@ from acquisition.nodes.processing_node import ProcessingNode
 from acquisition.nodes.recorder_node import Recorder
 from acquisition.nodes.view_node import LiveView, ViewServer
 from acquisition.runtime.network import open_session
+from acquisition.runtime.vocabulary import EventCode
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames, read_metadata
 from tests.nodes import free_endpoint
@@ -84,7 +85,7 @@ def test_one_poison_config_frame_stops_nothing_and_is_recorded(zsession, tmp_pat
     assert [d for d in recorded if frame.decode(d).header["node"] == "tester"] == [d for _, d in events]
     configs = [m.data for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.config(S)]
     assert configs == [poison("config")]  # the session's frame, verbatim
-    reports = [frame.decode(d).header for d in recorded if frame.decode(d).header["code"] == "bad_frame"]
+    reports = [frame.decode(d).header for d in recorded if frame.decode(d).header["code"] == EventCode.BAD_FRAME]
     assert len(reports) == 1 and reports[0]["reason"] == "config" and reports[0]["count"] == 1
     assert read_metadata(tmp_path / "r.mcap") == {}  # a list describes no session
 
@@ -125,7 +126,7 @@ def test_a_flood_of_bad_frames_makes_one_event_per_second_carrying_the_count(zse
         n += 1
     rec.stop()
     reports = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
-    reports = [h for h in reports if h["code"] == "bad_frame"]
+    reports = [h for h in reports if h["code"] == EventCode.BAD_FRAME]
     assert 2 <= len(reports) <= 4  # one a second, and the rest at the end
     assert sum(h["count"] for h in reports) == n == rec.node.counters.bad_frames["version"]
 
@@ -171,7 +172,7 @@ def test_a_repeated_or_reordered_seq_is_recorded_counted_and_reported(zsession, 
     assert rec.node.counters.held_seq[topics.event(S)] == 4
     headers = [frame.decode(m.data).header for m in iter_frames(tmp_path / "r.mcap") if m.topic == topics.event(S)]
     assert [h["seq"] for h in headers if h["node"] == "tester"] == [0, 1, 3, 1, 4]
-    (report,) = [h for h in headers if h["code"] == "frames_out_of_order"]
+    (report,) = [h for h in headers if h["code"] == EventCode.FRAMES_OUT_OF_ORDER]
     assert report["message"] == f"{topics.event(S)}: seq 1 after seq 3"
     t = inspect(tmp_path / "r.mcap").topics[topics.event(S)]
     assert (t.lost, t.duplicated) == (1, 1)

@@ -19,8 +19,10 @@ from pathlib import Path
 import pytest
 
 from acquisition.config import builtin_config_path
+from acquisition.runtime.vocabulary import EventCode
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames
+from recordings.vocabulary import Level
 
 REPO = Path(__file__).resolve().parents[1]
 VOLUMES, N_TX = 6, 5  # quick.toml
@@ -102,7 +104,7 @@ class Outcome:
         return [e["code"] for e in self.events if node is None or e["node"] == node]
 
     def summary(self) -> str:
-        return next((e["message"] for e in self.events if e["code"] == "sync_summary"), "")
+        return next((e["message"] for e in self.events if e["code"] == EventCode.SYNC_SUMMARY), "")
 
 
 def check_common(o: Outcome) -> None:
@@ -117,7 +119,7 @@ def test_a_clean_usb_session_assembles_every_volume(tmp_path, env):
     o = Outcome(out)
     check_common(o)
     assert o.clean == ALL and set(o.rf["A"]) == set(o.rf["B"]) == ALL
-    assert all(c not in o.codes() for c in ("block_missing", "incomplete", "missed_trigger"))
+    assert all(c not in o.codes() for c in (EventCode.BLOCK_MISSING, EventCode.INCOMPLETE, EventCode.MISSED_TRIGGER))
     link = o.status["driver-A"]
     assert link["link_short_transfers"] >= VOLUMES  # the USB path really ran: a short transfer per block at least
 
@@ -130,7 +132,7 @@ def test_dropped_blocks_are_counted_per_unit_and_their_volumes_dropped(tmp_path,
     assert set(o.rf["A"]) == ALL - {2} and set(o.rf["B"]) == ALL - {4}
     assert o.clean == ALL - {2, 4}
     assert o.status["driver-A"]["missing_blocks"] == 1 and o.status["driver-B"]["missing_blocks"] == 1
-    assert o.status["processing"]["incomplete"] == 2
+    assert o.status["processing"][EventCode.INCOMPLETE] == 2
     assert "incomplete 2: volumes [2, 4]" in o.summary()
 
 
@@ -141,7 +143,7 @@ def test_a_corrupt_payload_is_caught_by_the_crc_and_never_recorded(tmp_path, env
     check_common(o)
     assert set(o.rf["B"]) == ALL - {3} and o.clean == ALL - {3}
     assert o.status["driver-B"]["corrupt_blocks"] == 1
-    assert "block_corrupt" in o.codes("driver-B")
+    assert EventCode.BLOCK_CORRUPT in o.codes("driver-B")
 
 
 def test_a_slave_missing_a_trigger_in_a_burst_marks_every_volume_it_cost(tmp_path, env):
@@ -154,16 +156,16 @@ def test_a_slave_missing_a_trigger_in_a_burst_marks_every_volume_it_cost(tmp_pat
     assert o.clean == set(range(first_bad))
     # a burst is not realigned: the slave's volumes 1..4 come from later events; volume 5 would need a 31st trigger
     assert set(o.rf["B"]) == ALL - {VOLUMES - 1}
-    assert "trigger_realigned" not in o.codes()
+    assert EventCode.TRIGGER_REALIGNED not in o.codes()
     # the slave's own download says so, without the processing node
-    assert o.codes("driver-B").count("missed_trigger") == 1
+    assert o.codes("driver-B").count(EventCode.MISSED_TRIGGER) == 1
     b = o.status["driver-B"]
     assert b["misaligned_blocks"] == VOLUMES - 1 - first_bad and b["burst_volumes_lost"] == VOLUMES - first_bad
-    summary = next(e for e in o.events if e["code"] == "burst_volumes_lost")
-    assert summary["node"] == "driver-B" and summary["level"] == "warning"
+    summary = next(e for e in o.events if e["code"] == EventCode.BURST_VOLUMES_LOST)
+    assert summary["node"] == "driver-B" and summary["level"] == Level.WARNING
     assert f"{VOLUMES - first_bad} of {VOLUMES} volumes lost to 1 missed trigger" in summary["message"]
     assert f"misaligned {list(range(first_bad, VOLUMES - 1))}" in summary["message"] and "never acquired [5]" in summary["message"]
-    assert o.status["processing"]["missed_trigger"] == VOLUMES - 1 - first_bad
+    assert o.status["processing"][EventCode.MISSED_TRIGGER] == VOLUMES - 1 - first_bad
     assert f"missed_trigger {VOLUMES - 1 - first_bad}: volumes {list(range(first_bad, VOLUMES - 1))}" in o.summary()
 
 
@@ -187,11 +189,11 @@ def test_a_slave_missing_a_trigger_in_a_stream_is_realigned_and_costs_at_most_3_
     # lost from the missed trigger's volume up to where the master held; clean from there to the end
     assert lost == set(range(1, max(lost) + 1))
     assert o.status["processing"]["assembled"] == volumes - len(lost)
-    realigned = [e for e in o.events if e["code"] == "trigger_realigned"]
-    assert len(realigned) == 1 and realigned[0]["node"] == "acquire" and realigned[0]["level"] == "warning"
+    realigned = [e for e in o.events if e["code"] == EventCode.TRIGGER_REALIGNED]
+    assert len(realigned) == 1 and realigned[0]["node"] == "acquire" and realigned[0]["level"] == Level.WARNING
     assert f"the gap cost {len(lost)} volume(s): {sorted(lost)}" in realigned[0]["message"]
     assert o.status["driver-B"]["rearms"] == 1 and o.status["driver-B"]["missed_triggers"] == 1
-    assert "blocks_lost" not in o.codes("driver-B")  # the volumes the re-arm skipped are named by the realignment
+    assert EventCode.BLOCKS_LOST not in o.codes("driver-B")  # the volumes the re-arm skipped are named by the realignment
 
 
 def test_a_block_late_by_several_volumes_still_pairs(tmp_path, env):
@@ -201,7 +203,7 @@ def test_a_block_late_by_several_volumes_still_pairs(tmp_path, env):
     check_common(o)
     assert o.clean == ALL
     assert o.status["driver-B"]["late_blocks"] == 1 and o.status["driver-B"]["missing_blocks"] == 0
-    assert {"block_missing", "block_late"} <= set(o.codes("driver-B"))
+    assert {EventCode.BLOCK_MISSING, EventCode.BLOCK_LATE} <= set(o.codes("driver-B"))
 
 
 def test_a_stalled_endpoint_is_cleared_and_nothing_is_lost(tmp_path, env):
@@ -225,11 +227,11 @@ def test_an_unplugged_unit_replugged_in_time_loses_nothing(tmp_path, env):
 def test_a_unit_unplugged_for_good_ends_the_session_with_exit_1(tmp_path, env):
     code, err, out = acquire(tmp_path, env, 'disconnect = [["B", 3]]')
     assert code == 1
-    assert "unit_lost" in err and "not back within" in err
+    assert EventCode.UNIT_LOST in err and "not back within" in err
     o = Outcome(out)
     check_common(o)
     assert set(o.rf["B"]) == {0, 1, 2}
-    assert "unit_lost" in o.codes("driver-B")
+    assert EventCode.UNIT_LOST in o.codes("driver-B")
 
 
 def test_an_overheating_unit_is_stopped_and_the_session_ends_with_exit_1(tmp_path, env):
@@ -239,7 +241,7 @@ def test_an_overheating_unit_is_stopped_and_the_session_ends_with_exit_1(tmp_pat
     o = Outcome(out)
     check_common(o)
     assert set(o.rf["A"]) == {0, 1}
-    assert "unit_fault" in o.codes("driver-A")
+    assert EventCode.UNIT_FAULT in o.codes("driver-A")
 
 
 def test_clock_drift_beyond_tolerance_is_reported_and_volumes_still_pair(tmp_path, env):
@@ -248,6 +250,6 @@ def test_clock_drift_beyond_tolerance_is_reported_and_volumes_still_pair(tmp_pat
     o = Outcome(out)
     check_common(o)
     assert o.clean == ALL
-    assert o.status["processing"]["clock_drift"] == 1
-    drift = next(e for e in o.events if e["code"] == "clock_drift")
+    assert o.status["processing"][EventCode.CLOCK_DRIFT] == 1
+    drift = next(e for e in o.events if e["code"] == EventCode.CLOCK_DRIFT)
     assert "unit B" in drift["message"]

@@ -18,9 +18,11 @@ import pytest
 
 from acquisition.config import load_config
 from acquisition.runtime.status import DriverCounters, RecorderCounters
+from acquisition.runtime.vocabulary import EventCode
 from acquisition.session.simulation import render
 from recordings import frame, topics
 from recordings.mcap_io import inspect, is_cut, iter_frames
+from recordings.vocabulary import FrameKind
 from tests.nodes import SessionWatch, free_endpoint, slow_config, ulaop, wait_until
 
 VOLUME_RATE = 4.0  # slow_config: 5 transmits at 20 Hz
@@ -91,9 +93,9 @@ def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, en
         assert tester.wait_for_subscribers(topics.event(session), 30)
         for k in range(21):
             if k == 10:
-                h = {**tester.header("config", topics.config(session)), "config": ["not", "a", "config"]}
+                h = {**tester.header(FrameKind.CONFIG, topics.config(session)), "config": ["not", "a", "config"]}
                 tester.put(topics.config(session), frame.encode(h))
-            tester.event("info", "ping", f"good {k}")
+            tester.event(EventCode.NODE_RECOVERED, f"good {k}")  # any code: the frames are what counts
         wait_until(
             lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.event(session)] >= 20 and watch.counters("recorder", RecorderCounters).held_seq[topics.config(session)] == 0,
             30,
@@ -103,7 +105,7 @@ def test_record_keeps_every_good_frame_around_a_poison_config_frame(tmp_path, en
     assert rec.stop() == 0, rec.stderr
     events = events_of(out, session)
     assert [e["message"] for e in events if e["node"] == "tester"] == [f"good {k}" for k in range(21)]
-    reports = [e for e in events if e["code"] == "bad_frame"]
+    reports = [e for e in events if e["code"] == EventCode.BAD_FRAME]
     assert len(reports) == 1 and reports[0]["reason"] == "config"
     assert inspect(out).topics[topics.config(session)].messages == 1  # recorded verbatim
 
@@ -114,7 +116,7 @@ def test_a_file_size_limit_mid_session_ends_acquire_with_one_error_line_and_a_re
     out = tmp_path / "full.mcap"
     limit = 6_000_000
     p = ulaop("acquire", str(config), "--out", str(out), "--listen", free_endpoint(), env=env, prefix=("prlimit", f"--fsize={limit}"))
-    p.wait_for_line("recording_failed", 120, stream="stderr")  # the recorder's event, as acquire reports it
+    p.wait_for_line(EventCode.RECORDING_FAILED, 120, stream="stderr")  # the recorder's event, as acquire reports it
     failed_at = time.monotonic()
     assert p.wait(180) == 1, p.stderr
     assert time.monotonic() - failed_at < 10, "acquire did not end within 10 s of the failed write"
@@ -175,7 +177,7 @@ def test_nodes_stopped_and_continued_are_reported_stale_and_the_session_complete
     for u in "AB":
         t = info.topics[topics.rf(session, u)]
         assert (t.messages, t.lost, t.duplicated) == (volumes, 0, 0)  # none overwritten in shared memory while the recorder was stopped
-    stale = [e["message"] for e in events_of(out, session) if e["code"] == "node_stale"]
+    stale = [e["message"] for e in events_of(out, session) if e["code"] == EventCode.NODE_STALE]
     for node in hung:
         assert any(m.startswith(f"{node}: no status for") for m in stale), (node, stale)
     a = [frame.decode(m.data).header["trigger_ns"] for m in iter_frames(out) if m.topic == topics.rf(session, "A")]
@@ -226,8 +228,8 @@ def test_nodes_of_the_same_session_name_with_another_run_are_not_recorded(tmp_pa
         watch.wait_alive({"recorder"})
         mine, theirs = Node(z, session, "mine", "run-mine"), Node(z, session, "theirs", "run-other")
         assert mine.wait_for_subscribers(topics.event(session), 30)
-        mine.event("info", "x", "from this run")  # one zenoh session: delivered in this order
-        theirs.event("info", "x", "from another run")
+        mine.event(EventCode.NODE_RECOVERED, "from this run")  # one zenoh session: delivered in this order
+        theirs.event(EventCode.NODE_RECOVERED, "from another run")
         wait_until(lambda: watch.counters("recorder", RecorderCounters).other_run >= 1, 30, "the recorder to take both")
         mine.close()
         theirs.close()
@@ -263,7 +265,7 @@ def test_a_disk_filling_mid_session_warns_then_ends_the_recording_closed_and_ind
         # seconds of this session's data
         free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
         (small_disk / "filler").write_bytes(bytes(free - 64 * 2**20 - 20_000_000))
-        p.wait_for_line("disk_low", 60, stream="stderr")
+        p.wait_for_line(EventCode.DISK_LOW, 60, stream="stderr")
     assert p.wait(120) == 1, p.stderr
     errors = error_lines(p.stderr)
     assert len(errors) == 1 and str(out) in errors[0] and "nearly full" in errors[0], p.stderr

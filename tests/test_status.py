@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from acquisition.runtime.status import AcquireCounters, DriverCounters, ProcessingCounters, RecorderCounters, ReplayCounters, ViewCounters
+from acquisition.runtime.vocabulary import SYNC_PROBLEMS, EventCode
 from acquisition.session import sync
 
 SPEC = Path(__file__).resolve().parents[1] / "docs" / "spec.md"
@@ -52,9 +53,23 @@ def test_a_misspelt_counter_is_an_error_not_a_silent_zero():
 
 
 def test_every_sync_problem_has_its_counter():
-    raised = set(re.findall(r'SyncProblem\(\s*"(\w+)"', Path(sync.__file__).read_text()))
-    assert raised and raised <= set(sync.PROBLEM_CODES)
-    assert {*sync.PROBLEM_CODES, "processing_error"} <= {f.name for f in fields(ProcessingCounters)}
+    raised = {EventCode[name] for name in re.findall(r"SyncProblem\(\s*EventCode\.(\w+)", Path(sync.__file__).read_text())}
+    assert raised == set(SYNC_PROBLEMS)
+    assert set(ProcessingCounters().problems) == {*SYNC_PROBLEMS, EventCode.PROCESSING_ERROR}
+
+
+def test_the_processing_nodes_problems_go_out_each_by_its_code():
+    """Every problem counter is on the wire, 0 included, under its event code, as the
+    plain fields they once were; a peer's frame is read back into them alone."""
+    c = ProcessingCounters(blocks=5)
+    c.problems[EventCode.LATE] += 2
+    wire = c.wire()
+    assert list(wire)[-8:] == ["missed_trigger", "trigger_mismatch", "incomplete", "duplicate", "late", "clock_drift", "clock_offset", "processing_error"]
+    assert (wire["late"], wire["incomplete"], wire["blocks"]) == (2, 0, 5)
+    assert all(type(k) is str for k in wire)
+    assert ProcessingCounters.parse(wire) == c
+    got = ProcessingCounters.parse({"incomplete": 3, "problems": 1, "not_a_code": 4})
+    assert dict(got.problems) == {**dict.fromkeys((*SYNC_PROBLEMS, EventCode.PROCESSING_ERROR), 0), EventCode.INCOMPLETE: 3}
 
 
 def test_the_spec_table_names_every_counter_of_each_kind():
@@ -69,6 +84,6 @@ def test_the_spec_table_names_every_counter_of_each_kind():
     for node, kind in KINDS.items():
         documented = {re.sub(r"<\w+>$", "<", n) for n in re.findall(r"`([\w:<>]+)`", rows[node].split("(rates")[0])}
         if kind is ProcessingCounters:  # "and one per sync problem code"
-            documented |= set(sync.PROBLEM_CODES)
-        coded = {f.name if "prefix" not in f.metadata else f.metadata["prefix"] + "<" for f in fields(kind)} - common
+            documented |= set(SYNC_PROBLEMS)
+        coded = set().union(*(f.metadata.get("keys") or {f.metadata["prefix"] + "<" if "prefix" in f.metadata else f.name} for f in fields(kind))) - common
         assert coded == documented, node

@@ -187,7 +187,7 @@ def test_a_unit_killed_mid_session_ends_acquire_with_exit_1_and_an_intact_file(t
     os.kill(pid, signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 1
-    assert "unit_lost" in stderr and "driver-B" in stderr
+    assert EventCode.UNIT_LOST in stderr and "driver-B" in stderr
     info = inspect(out)
     assert not info.cut  # closed properly despite the loss
     events = [frame.decode(d).header for d in frames_by_topic(out).get(topics.event(session), [])]

@@ -5,6 +5,7 @@ import re
 import numpy as np
 import pytest
 
+from acquisition.runtime.vocabulary import EventCode
 from acquisition.session.sync import DRIFT_TOLERANCE_PPM, ClockMonitor, TriggerCount, VolumeAssembler
 
 
@@ -27,7 +28,7 @@ def test_never_joins_halves_of_different_triggers():
     asm = VolumeAssembler(("A", "B"))
     asm.add("A", 3, *block(3))
     done, problems = asm.add("B", 3, *block(3, offset_ns=333_333))  # the slave's trigger was the next one
-    assert done == [] and [(p.code, p.units) for p in problems] == [("missed_trigger", ("B",))]
+    assert done == [] and [(p.code, p.units) for p in problems] == [(EventCode.MISSED_TRIGGER, ("B",))]
     assert "volume 3" in problems[0].message and "unit B missed a trigger" in problems[0].message
 
 
@@ -38,7 +39,7 @@ def test_halves_of_unrelated_triggers_are_a_mismatch_naming_both_units():
     b[2], b[5] = a[2] + 1000, a[5] - 1000  # neither unit is consistently late
     asm.add("A", 3, a, payload)
     done, problems = asm.add("B", 3, b, payload)
-    assert done == [] and [(p.code, p.units) for p in problems] == [("trigger_mismatch", ("A", "B"))]
+    assert done == [] and [(p.code, p.units) for p in problems] == [(EventCode.TRIGGER_MISMATCH, ("A", "B"))]
 
 
 def test_a_missing_half_is_dropped_after_a_bounded_wait_and_a_late_one_is_refused():
@@ -48,17 +49,17 @@ def test_a_missing_half_is_dropped_after_a_bounded_wait_and_a_late_one_is_refuse
     for v in range(1, 6):
         for u in "AB":
             problems += asm.add(u, v, *block(v))[1]
-    assert [(p.code, p.volume, p.units) for p in problems] == [("incomplete", 0, ("B",))]
+    assert [(p.code, p.volume, p.units) for p in problems] == [(EventCode.INCOMPLETE, 0, ("B",))]
     done, late = asm.add("B", 0, *block(0))
-    assert done == [] and [p.code for p in late] == ["late"]
+    assert done == [] and [p.code for p in late] == [EventCode.LATE]
     assert len(asm._closed) <= 4  # bounded bookkeeping
 
 
 def test_duplicates_and_the_end_of_stream():
     asm = VolumeAssembler(("A", "B"))
     asm.add("A", 7, *block(7))
-    assert [p.code for p in asm.add("A", 7, *block(7))[1]] == ["duplicate"]
-    assert [(p.code, p.volume) for p in asm.flush()] == [("incomplete", 7)]
+    assert [p.code for p in asm.add("A", 7, *block(7))[1]] == [EventCode.DUPLICATE]
+    assert [(p.code, p.volume) for p in asm.flush()] == [(EventCode.INCOMPLETE, 7)]
     with pytest.raises(ValueError, match="unit: 'C'"):
         asm.add("C", 8, *block(8))
 
@@ -85,7 +86,7 @@ def test_a_calibrated_drift_is_no_problem_and_an_extra_one_is_reported_once():
     extra = 20.0 + 1.6 * DRIFT_TOLERANCE_PPM
     faulty = ClockMonitor({"B": (1500.0, 20.0)})
     problems = [p for trig, clock in clock_blocks(1500.0, extra) for p in faulty.add("B", trig, clock)]
-    assert [(p.code, p.units) for p in problems] == [("clock_drift", ("B",))]
+    assert [(p.code, p.units) for p in problems] == [(EventCode.CLOCK_DRIFT, ("B",))]
     reported = float(re.search(r"drifts ([-+\d.]+) ppm", problems[0].message).group(1))
     assert reported == pytest.approx(80.0, abs=2.0)  # fitted over the first ~1 ms: 1 ns ticks
 
@@ -93,7 +94,7 @@ def test_a_calibrated_drift_is_no_problem_and_an_extra_one_is_reported_once():
 def test_a_clock_offset_beyond_tolerance_is_reported():
     mon = ClockMonitor({"B": (1500.0, 0.0)})
     problems = [p for trig, clock in clock_blocks(1500.0 + 5000.0, 0.0) for p in mon.add("B", trig, clock)]
-    assert [(p.code, p.units) for p in problems] == [("clock_offset", ("B",))]
+    assert [(p.code, p.units) for p in problems] == [(EventCode.CLOCK_OFFSET, ("B",))]
 
 
 def test_no_verdict_before_the_triggers_span_a_millisecond():
@@ -101,7 +102,7 @@ def test_no_verdict_before_the_triggers_span_a_millisecond():
     trig, clock = next(clock_blocks(0.0, 500.0))
     assert mon.add("B", trig[:3], clock[:3]) == []  # 0.67 ms of triggers
     assert mon.fit("B") is None
-    assert [p.code for p in mon.add("B", trig[3:], clock[3:])] == ["clock_drift"]
+    assert [p.code for p in mon.add("B", trig[3:], clock[3:])] == [EventCode.CLOCK_DRIFT]
 
 
 PRI_NS, N_TX = 1e9 / 3000.0, 5

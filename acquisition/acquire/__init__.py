@@ -37,6 +37,7 @@ from acquisition.runtime.node import Node
 from acquisition.runtime.parent_watch import child_env
 from acquisition.runtime.progress import Progress
 from acquisition.runtime.status import AcquireCounters
+from acquisition.runtime.vocabulary import EventCode
 from recordings.storage import check_fits
 
 __all__ = ["SessionWatch", "run_acquire"]
@@ -109,7 +110,7 @@ def run_acquire(
         from drivers.unit.trigger import reset_shared
 
         sync = default_sync_path(cfg, run)
-        failure: tuple[str, str] | None = None  # (event code, message)
+        failure: tuple[EventCode, str] | None = None  # (event code, message)
         complete = False  # every volume acquired: the processing node may take them all in
         try:
             failure = _start_consumers(children, watch, cfg, config_path, out, view_port)
@@ -120,10 +121,10 @@ def run_acquire(
                 failure = monitor(node, cfg, volumes, watch, children.procs, out)
                 complete = failure is None
             if failure is not None:
-                node.event("error", *failure)
+                node.event(*failure)
         except KeyboardInterrupt:
-            node.event("warning", "interrupted", "acquisition interrupted by the operator")
-            failure = ("interrupted", "interrupted by the operator; the recording is closed")
+            node.event(EventCode.INTERRUPTED, "acquisition interrupted by the operator")
+            failure = (EventCode.INTERRUPTED, "interrupted by the operator; the recording is closed")
         finally:
             _finish(node, children, watch, complete)
             for s in subs:
@@ -132,7 +133,7 @@ def run_acquire(
             sync.unlink(missing_ok=True)
             summary(out, watch, cfg.name)
     if failure is not None:
-        raise (Interrupted if failure[0] == "interrupted" else RunFailure)(failure[1])
+        raise (Interrupted if failure[0] == EventCode.INTERRUPTED else RunFailure)(failure[1])
     return 0
 
 
@@ -154,7 +155,7 @@ def _prepared(config_path: Path, cfg: SessionConfig, out: Path, volumes: int | N
     return volumes
 
 
-def _start_consumers(children: _Children, watch: SessionWatch, cfg: SessionConfig, config_path: Path, out: Path, view_port: int | None) -> tuple[str, str] | None:
+def _start_consumers(children: _Children, watch: SessionWatch, cfg: SessionConfig, config_path: Path, out: Path, view_port: int | None) -> tuple[EventCode, str] | None:
     """The recorder, the live view and the processing node, started together (each waits
     for the recorder, up to STARTUP_TIMEOUT_S, before its first status); None once all
     are up (the processing node subscribed), else why not."""

@@ -14,6 +14,7 @@ from acquisition.acquire._timing import DRAIN_TIMEOUT_S, FAILED_FINISH_S, FINAL_
 from acquisition.acquire._watch import SessionWatch
 from acquisition.runtime.node import Node
 from acquisition.runtime.status import DriverCounters, ProcessingCounters, RecorderCounters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import topics
 
 log = logging.getLogger(__name__)
@@ -52,12 +53,12 @@ def finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionW
         try:
             proc.wait(timeout=limit)
         except subprocess.TimeoutExpired:
-            node.event("warning", "processing_stuck", f"the processing node did not finish within {limit:g} s; stopped")
+            node.event(EventCode.PROCESSING_STUCK, f"the processing node did not finish within {limit:g} s; stopped")
             proc.kill()
             proc.wait()
     if proc.returncode not in (0, -signal.SIGKILL) and "processing" not in watch.reported:
         watch.reported.add("processing")
-        node.event("error", "processing_lost", f"the processing node exited with code {proc.returncode}; raw data are recorded, reprocess with ulaop process --from")
+        node.event(EventCode.PROCESSING_LOST, f"the processing node exited with code {proc.returncode}; raw data are recorded, reprocess with ulaop process --from")
     c = watch.counters("processing", ProcessingCounters)
     lost = " (the processing node failed)" if "processing" in watch.reported else ""
     print(f"processing: {c.processed} of {c.assembled} volumes processed live ({c.skipped} skipped to keep up), {c.localizations} localizations{lost}")
@@ -136,7 +137,7 @@ def summary(out: Path, watch: SessionWatch, session: str) -> None:
         if kept < sent:
             missing.append(f"unit {name.removeprefix('driver-')}: {sent - kept} of {sent} blocks sent are not in the recording")
     # a recording that ended early holds none of what came after, counted or not
-    if missing or watch.event_of("recorder", ("recording_failed",)) is not None or watch.state("recorder") == "failed":
+    if missing or watch.event_of("recorder", (EventCode.RECORDING_FAILED,)) is not None or watch.state("recorder") == NodeState.FAILED:
         text = text.replace("losses: none", "losses: none among the recorded frames")
     if missing:
         text += "\nnot recorded: " + "; ".join(missing)

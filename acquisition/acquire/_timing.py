@@ -1,5 +1,7 @@
 """The orchestrator's waits and limits, in one place."""
 
+from acquisition.runtime.vocabulary import EventCode, NodeState
+
 STARTUP_TIMEOUT_S = 60.0
 # The processing node and the view are best effort: they skip volumes, the recording must
 # not wait for them. On a host with few cores they run this much nicer than the rest.
@@ -15,6 +17,6 @@ PEER_WAIT_S = 0.5  # for a first link to another peer, before asking who is aliv
 PEER_SETTLE_S = 0.5  # then for gossip to link the peers it knows
 PEER_WAIT_MAX_S = 5.0  # ... and with --connect peers given, which must answer: a loaded host links slowly
 LIVE_QUERY_S = 1.0
-OPTIONAL_NODES = ("processing", "view")  # their loss is reported, the session goes on
-FINAL_STATES = ("stopped", "interrupted", "failed", "fault")  # a node's state in its last status
+OPTIONAL_NODES = {"processing": EventCode.PROCESSING_LOST, "view": EventCode.VIEW_LOST}  # their loss is reported (this code), the session goes on
+FINAL_STATES = (NodeState.STOPPED, NodeState.INTERRUPTED, NodeState.FAILED, NodeState.FAULT)  # a node's state in its last status
 FINAL_STATUS_WAIT_S = 2.0  # for the drivers' last status, before the summary counts their blocks

@@ -17,7 +17,9 @@ from acquisition.nodes.realign import Realigner
 from acquisition.runtime.node import Node, live_nodes
 from acquisition.runtime.progress import Progress
 from acquisition.runtime.status import Counters, DriverCounters, RecorderCounters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, topics
+from recordings.vocabulary import Level
 
 C = TypeVar("C", bound=Counters)
 
@@ -44,7 +46,7 @@ class SessionWatch:
     def state(self, node: str):
         return self.status.get(node, {}).get("state")
 
-    def event_of(self, node: str, codes: tuple[str, ...]) -> dict | None:
+    def event_of(self, node: str, codes: tuple[EventCode, ...]) -> dict | None:
         return next((e for e in self.events if e.get("node") == node and e.get("code") in codes), None)
 
     def lost(self, procs: dict) -> str | None:
@@ -54,7 +56,7 @@ class SessionWatch:
         for GONE_SETTLE_S with no "stopped" status and no clean exit is a lost unit."""
         now = time.monotonic()
         for name, since in list(self.gone.items()):
-            finished = self.state(name) in ("stopped", "interrupted") or (name in procs and procs[name].poll() == 0)
+            finished = self.state(name) in (NodeState.STOPPED, NodeState.INTERRUPTED) or (name in procs and procs[name].poll() == 0)
             if name.startswith("driver") and not finished and now - since > GONE_SETTLE_S:
                 return name
         return None
@@ -119,7 +121,7 @@ def watch_session(z: zenoh.Session, session: str, watch: SessionWatch) -> list:
         if h is None:
             return
         watch.events.append(h)
-        if h["node"] == "acquire" and h.get("level") == "error":
+        if h["node"] == "acquire" and h.get("level") == Level.ERROR:
             return  # the session's own error line says it
         print(f"{h['node']}: {h.get('level')}: {h.get('code')}: {h.get('message')}", file=sys.stderr)
 
@@ -142,7 +144,7 @@ def watch_session(z: zenoh.Session, session: str, watch: SessionWatch) -> list:
     ]
 
 
-def wait_for(cond, timeout_s: float, procs: dict, what: str) -> tuple[str, str] | None:
+def wait_for(cond, timeout_s: float, procs: dict, what: str) -> tuple[EventCode, str] | None:
     """None once ``cond`` holds; else why not (a node exited, or the timeout)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -150,12 +152,12 @@ def wait_for(cond, timeout_s: float, procs: dict, what: str) -> tuple[str, str] 
             return None
         for name, p in procs.items():
             if p.poll() is not None:
-                return "startup", f"{name} exited with code {p.returncode} while the session waited for {what} to start"
+                return EventCode.STARTUP, f"{name} exited with code {p.returncode} while the session waited for {what} to start"
         time.sleep(0.02)
-    return "startup", f"{what} did not start within {timeout_s:g} s"
+    return EventCode.STARTUP, f"{what} did not start within {timeout_s:g} s"
 
 
-def monitor(node: Node, cfg: SessionConfig, volumes: int, watch: SessionWatch, procs: dict, out: Path) -> tuple[str, str] | None:
+def monitor(node: Node, cfg: SessionConfig, volumes: int, watch: SessionWatch, procs: dict, out: Path) -> tuple[EventCode, str] | None:
     """Watch the session until the drivers are done (None) or something fails (its
     event code and message)."""
     drivers = [f"driver-{u.name}" for u in cfg.units]
@@ -181,44 +183,44 @@ def monitor(node: Node, cfg: SessionConfig, volumes: int, watch: SessionWatch, p
                 return None
 
 
-def driver_failure(watch: SessionWatch, procs: dict, drivers: list[str]) -> tuple[str, str] | None:
+def driver_failure(watch: SessionWatch, procs: dict, drivers: list[str]) -> tuple[EventCode, str] | None:
     lost = watch.lost(procs)
     if lost:
-        return "unit_lost", f"unit_lost: {lost} disappeared (liveliness token gone) before the session ended"
+        return EventCode.UNIT_LOST, f"{EventCode.UNIT_LOST}: {lost} disappeared (liveliness token gone) before the session ended"
     for name in drivers:
         code = procs[name].poll()
         if code not in (None, 0):  # a crash that zenoh's lease has not reported yet
-            e = watch.event_of(name, ("unit_lost", "unit_fault", "unit_error", "node_error"))
+            e = watch.event_of(name, (EventCode.UNIT_LOST, EventCode.UNIT_FAULT, EventCode.UNIT_ERROR, EventCode.NODE_ERROR))
             if e is not None:
-                return e["code"], f"{e['code']}: {name}: {e.get('message')}"
-            return "unit_lost", f"unit_lost: {name} exited with code {code} before the session ended"
+                return EventCode(e["code"]), f"{e['code']}: {name}: {e.get('message')}"
+            return EventCode.UNIT_LOST, f"{EventCode.UNIT_LOST}: {name} exited with code {code} before the session ended"
     return None
 
 
-def recorder_failure(watch: SessionWatch, procs: dict, out: Path, now: float) -> tuple[str, str] | None:
+def recorder_failure(watch: SessionWatch, procs: dict, out: Path, now: float) -> tuple[EventCode, str] | None:
     """Why the recorder cannot go on, or None. A process that ended is given
     GONE_SETTLE_S for its last event (the reason) to arrive."""
-    e = watch.event_of("recorder", ("recording_failed", "node_error"))
+    e = watch.event_of("recorder", (EventCode.RECORDING_FAILED, EventCode.NODE_ERROR))
     if e is not None:
-        return "recorder_failed", f"the recording failed: {e.get('message')}"
+        return EventCode.RECORDER_FAILED, f"the recording failed: {e.get('message')}"
     if "recorder" in watch.exited and now - watch.exited["recorder"] > GONE_SETTLE_S:
-        return "recorder_lost", f"the recorder exited with code {procs['recorder'].returncode} during the session; {out} holds what it had written"
+        return EventCode.RECORDER_LOST, f"the recorder exited with code {procs['recorder'].returncode} during the session; {out} holds what it had written"
     if "recorder" in watch.gone and now - watch.gone["recorder"] > 10 * GONE_SETTLE_S:
-        return "recorder_lost", f"the recorder disappeared from the network (liveliness token gone); {out} holds what it had written"
+        return EventCode.RECORDER_LOST, f"the recorder disappeared from the network (liveliness token gone); {out} holds what it had written"
     silent = now - watch.heard.get("recorder", now)
     if silent > RECORDER_STALE_END_S:
-        return "recorder_stale", f"the recorder has sent no status for {silent:.0f} s (hung?); the session is ended, {out} holds what it had written"
+        return EventCode.RECORDER_STALE, f"the recorder has sent no status for {silent:.0f} s (hung?); the session is ended, {out} holds what it had written"
     return None
 
 
 def optional_nodes(node: Node, watch: SessionWatch, procs: dict) -> None:
     """A processing node or view that died is reported once; the session goes on."""
-    for name in OPTIONAL_NODES:
+    for name, code in OPTIONAL_NODES.items():
         p = procs.get(name)
         if p is None or name in watch.reported or p.poll() is None:
             continue
         watch.reported.add(name)
-        node.event("error", f"{name}_lost", f"the {name} node exited with code {p.returncode}; the recording goes on (reprocess with ulaop process --from)")
+        node.event(code, f"the {name} node exited with code {p.returncode}; the recording goes on (reprocess with ulaop process --from)")
 
 
 def staleness(node: Node, watch: SessionWatch, procs: dict, stale_s: float, now: float) -> None:
@@ -230,7 +232,7 @@ def staleness(node: Node, watch: SessionWatch, procs: dict, stale_s: float, now:
         silent = now - watch.heard[name]
         if silent > stale_s and name not in watch.stale:
             watch.stale.add(name)
-            node.event("warning", "node_stale", f"{name}: no status for {silent:.1f} s (network.stale_s = {stale_s:g}); a hung node holds back what it receives")
+            node.event(EventCode.NODE_STALE, f"{name}: no status for {silent:.1f} s (network.stale_s = {stale_s:g}); a hung node holds back what it receives")
         elif silent <= stale_s and name in watch.stale:
             watch.stale.discard(name)
-            node.event("info", "node_recovered", f"{name}: speaking again")
+            node.event(EventCode.NODE_RECOVERED, f"{name}: speaking again")

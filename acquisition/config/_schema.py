@@ -58,7 +58,7 @@ class ReceiveSettings:
 @dataclass(frozen=True)
 class ProcessingSettings:
     """The processing node: the beamformed box, motion estimation, clutter filter,
-    localization and super-resolution (issue 5)."""
+    localization and super-resolution (SPEC section 7)."""
 
     enabled: bool = True
     backend: ComputeBackend = ComputeBackend.AUTO  # beamforming

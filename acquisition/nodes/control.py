@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass
 
 from acquisition.runtime.node import Node
+from acquisition.runtime.vocabulary import EventCode
 from acquisition.session.sync import TriggerCount
 from drivers.unit.interface import Block, UnitDriver, UnitError
 from drivers.unit.settings import LinkMode, SequenceSettings, UnitSettings
@@ -139,7 +140,7 @@ class DriverControl:
         if new:
             c.missed_triggers += new
             then = "waiting to be re-armed" if self.mode == LinkMode.STREAM else "every later volume of the burst is misaligned"
-            self.node.event("warning", "missed_trigger", f"unit {self.unit.name}: volume {block.volume}: its transmits fired {behind} event(s) after the master's (it missed {new} trigger(s)); {then}")
+            self.node.event(EventCode.MISSED_TRIGGER, f"unit {self.unit.name}: volume {block.volume}: its transmits fired {behind} event(s) after the master's (it missed {new} trigger(s)); {then}")
             if self.mode == LinkMode.STREAM:
                 self._await_rearm_until = time.monotonic() + REARM_WAIT_S
 
@@ -159,7 +160,7 @@ class DriverControl:
                 break
             time.sleep(POLL_S)
         if self._held_since is not None and time.monotonic() - self._held_since > HOLD_LIMIT_S:
-            self.node.event("warning", "hold_expired", f"unit {self.unit.name}: held for {HOLD_LIMIT_S:g} s and nobody resumed it; firing on")
+            self.node.event(EventCode.HOLD_EXPIRED, f"unit {self.unit.name}: held for {HOLD_LIMIT_S:g} s and nobody resumed it; firing on")
             self._run(Command("resume"))
 
     def _answer(self, query) -> None:
@@ -204,7 +205,7 @@ class DriverControl:
         if never_arrived:
             message += f", {len(never_arrived)} never acquired {_listed(sorted(never_arrived))} (its count needed triggers past the master's last)"
         self.node.counters.burst_volumes_lost = len(lost)
-        self.node.event("warning", "burst_volumes_lost", message)
+        self.node.event(EventCode.BURST_VOLUMES_LOST, message)
 
     def close(self) -> None:
         self._queryable.undeclare()

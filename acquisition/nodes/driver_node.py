@@ -25,9 +25,11 @@ from acquisition.runtime import messages
 from acquisition.runtime.network import open_session
 from acquisition.runtime.node import Node, query_config
 from acquisition.runtime.status import DriverCounters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
 from drivers.unit.settings import Backend
 from recordings import frame, topics
+from recordings.vocabulary import FrameKind
 
 log = logging.getLogger(__name__)
 
@@ -98,10 +100,10 @@ def run_driver(
             # Before anything is published: the config and the first blocks must reach
             # the recorder that is already subscribed.
             if not node.wait_for_subscribers(topics.rf(cfg.name, unit_name), SUBSCRIBER_WAIT_S):
-                node.event("warning", "no_subscriber", f"nobody subscribes to {topics.rf(cfg.name, unit_name)} after {SUBSCRIBER_WAIT_S:g} s; streaming anyway")
+                node.event(EventCode.NO_SUBSCRIBER, f"nobody subscribes to {topics.rf(cfg.name, unit_name)} after {SUBSCRIBER_WAIT_S:g} s; streaming anyway")
             node.prepare_shared_memory(cfg.sequence.bytes_per_volume)  # not at the first block, while the unit fires
             if unit_settings.is_master:
-                config_bytes = messages.config_frame(node.header("config", topics.config(cfg.name)), session_cfg)
+                config_bytes = messages.config_frame(node.header(FrameKind.CONFIG, topics.config(cfg.name)), session_cfg)
                 queryable = z.declare_queryable(topics.config(cfg.name), lambda q: q.reply(q.key_expr, config_bytes))
                 node.put(topics.config(cfg.name), config_bytes)
             driver.configure(unit_settings, cfg.sequence, cfg.probe, volumes, acquisition_mode(session_cfg))
@@ -110,17 +112,17 @@ def run_driver(
             else:
                 driver.arm()
                 driver.start()
-            node.state = "running"
+            node.state = NodeState.RUNNING
             code = _stream(driver, node, cfg, unit_settings.is_master, rendered, volumes, stop)
             node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
             return code
         except UnitError as exc:
-            node.state = "fault"
-            node.event("error", "unit_lost" if isinstance(exc, DeviceLost) else "unit_fault" if isinstance(exc, UnitFault) else "unit_error", str(exc))
+            node.state = NodeState.FAULT
+            node.event(EventCode.UNIT_LOST if isinstance(exc, DeviceLost) else EventCode.UNIT_FAULT if isinstance(exc, UnitFault) else EventCode.UNIT_ERROR, str(exc))
             # the blocks sent before the fault are the lab's data: they must reach the recorder before this process
             # (and the shared memory they travel in) is gone
             node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
-            node.state = "fault"
+            node.state = NodeState.FAULT
             raise  # exit 1 with the one error line
         finally:
             if queryable is not None:
@@ -151,7 +153,7 @@ def _start_master(driver: UnitDriver, node: Node, stop: threading.Event) -> None
         except UnitStateError:
             if time.monotonic() > deadline or stop.is_set():
                 raise
-            node.state = "waiting for slave"
+            node.state = NodeState.WAITING_FOR_SLAVE
             node.publish_status()
             time.sleep(0.01)
 
@@ -169,7 +171,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
             block = driver.read_block(control.read_timeout(READ_TIMEOUT_S))
         except BlockCorrupt as exc:
             node.counters.corrupt_blocks += 1
-            node.event("warning", "block_corrupt", str(exc))
+            node.event(EventCode.BLOCK_CORRUPT, str(exc))
             continue
         if block is None:
             status = driver.status()
@@ -178,13 +180,13 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
         else:
             control.saw(block)  # before the publish, which may wait: a missed trigger is told at once
             t_put = time.perf_counter()
-            node.put(rf_key, messages.rf_frame(node.header("rf", rf_key), block))
+            node.put(rf_key, messages.rf_frame(node.header(FrameKind.RF, rf_key), block))
             waited = time.perf_counter() - t_put
             node.counters.publish_wait_us += int(waited * 1e6)
             log.debug("driver-%s: volume %d published (%.2f MB, waited %.1f ms)", driver.name, block.volume, block.data.nbytes / 1e6, waited * 1e3)
             if is_master and rendered is not None:
                 pose, rows = rendered.truth(block.volume)
-                node.put(truth_key, messages.truth_frame(node.header("truth", truth_key), block.volume, pose, rows))
+                node.put(truth_key, messages.truth_frame(node.header(FrameKind.TRUTH, truth_key), block.volume, pose, rows))
             blocks += 1
             gaps.saw(block.volume)
             node.counters.blocks = blocks
@@ -202,7 +204,7 @@ def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool,
     control.close()
     driver.stop()
     if stop.is_set():
-        node.state = "interrupted"
+        node.state = NodeState.INTERRUPTED
         node.publish_status(force=True)
     return 0
 
@@ -221,10 +223,10 @@ class _GapTracker:
         if volume in self.missing:
             self.missing.discard(volume)
             c.late_blocks += 1
-            self.node.event("warning", "block_late", f"unit {self.unit}: block of volume {volume} arrived late")
+            self.node.event(EventCode.BLOCK_LATE, f"unit {self.unit}: block of volume {volume} arrived late")
         elif volume > self.expected:
             self.missing.update(range(self.expected, volume))
-            self.node.event("warning", "block_missing", f"unit {self.unit}: no block for volume(s) {self.expected}..{volume - 1} (yet)")
+            self.node.event(EventCode.BLOCK_MISSING, f"unit {self.unit}: no block for volume(s) {self.expected}..{volume - 1} (yet)")
         self.expected = max(self.expected, volume + 1)
         c.missing_blocks = len(self.missing)
 
@@ -240,4 +242,4 @@ class _GapTracker:
             self.missing.update(range(self.expected, volumes))
         self.node.counters.missing_blocks = len(self.missing)
         if self.missing:
-            self.node.event("warning", "blocks_lost", f"unit {self.unit}: {len(self.missing)} block(s) never arrived: volumes {sorted(self.missing)[:16]}")
+            self.node.event(EventCode.BLOCKS_LOST, f"unit {self.unit}: {len(self.missing)} block(s) never arrived: volumes {sorted(self.missing)[:16]}")

@@ -32,11 +32,13 @@ from acquisition.runtime.network import received_bytes
 from acquisition.runtime.node import Node, query_config
 from acquisition.runtime.priority import lower_this_thread
 from acquisition.runtime.status import ProcessingCounters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from acquisition.session.pipeline import Pipeline
 from acquisition.session.sync import DEFAULT_MAX_PENDING, Synchronizer
 from drivers.unit.settings import LinkMode
 from processing.backends import backend_description
 from recordings import frame, topics
+from recordings.vocabulary import FrameKind
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +115,7 @@ class ProcessingNode:
         self.node = Node(z, cfg.name, node_name, run, ProcessingCounters())
         self.pipeline = Pipeline(cfg)
         self.sync = Synchronizer(cfg.units, pairing_window(cfg))
-        self._problem_volumes: dict[str, list[int]] = {}  # the first SUMMARY_VOLUMES of each kind
+        self._problem_volumes: dict[EventCode, list[int]] = {}  # the first SUMMARY_VOLUMES of each kind
         self._queue: deque = deque()
         self._cv = threading.Condition()
         self._stopping = False
@@ -123,8 +125,8 @@ class ProcessingNode:
         # a status sent before the recorder's subscription reaches us would show as a loss
         self.node.wait_for_recorder(recorder_wait_s)
         self.node.info["backend"] = backend_description(self.pipeline.backend)
-        self.node.event("info", "compute_backend", f"beamforming on {self.node.info['backend']}")
-        self.node.state = "running"
+        self.node.event(EventCode.COMPUTE_BACKEND, f"beamforming on {self.node.info['backend']}")
+        self.node.state = NodeState.RUNNING
         self.node.publish_status(force=True)
         self._worker = self.node.thread(self._work, "processing")
         self._ticker = self.node.thread(self._tick, "processing-status")
@@ -146,7 +148,7 @@ class ProcessingNode:
     def _bad_frame(self, key: str, reason: str, message: str) -> None:
         with self._cv:
             self.counters.bad_frame += 1
-        self.node.report("warning", "bad_frame", reason, f"{key}: {message}")
+        self.node.report(EventCode.BAD_FRAME, reason, f"{key}: {message}")
 
     def _take_rf(self, key: str, data: bytes) -> None:
         try:
@@ -155,13 +157,13 @@ class ProcessingNode:
             self._bad_frame(key, exc.reason, str(exc))
             return
         h = f.header
-        if f.kind != "rf" or not self.node.accepts(h):
-            if f.kind != "rf":
+        if f.kind != FrameKind.RF or not self.node.accepts(h):
+            if f.kind != FrameKind.RF:
                 self._bad_frame(key, "kind", f"a {f.kind!r} frame on a channel-data key")
             return
         why = rf_problem(h, f.payload, self.cfg)
         if why is not None:
-            self._bad_frame(key, "rf", f"seq {f.seq}: {why}")
+            self._bad_frame(key, FrameKind.RF, f"seq {f.seq}: {why}")
             return
         self.node.bind_run(h.get("run"))  # a node given only the config joins the run of the data
         unit, volume, trigger, clock = h["unit"], h["volume"], h["trigger_ns"], h["unit_clock_ns"]
@@ -179,25 +181,25 @@ class ProcessingNode:
         for p in problems:
             self._problem(p.code, p.message, p.volume)
 
-    def _problem(self, code: str, message: str, volume: int = -1) -> None:
+    def _problem(self, code: EventCode, message: str, volume: int = -1) -> None:
         """Count it; raise an event for the 1st, 10th, 100th, ... of each kind (a unit
         that lags could otherwise flood the session with one event per volume); the
         volumes of each kind are listed in one summary event at the end."""
         with self._cv:
-            n = getattr(self.counters, code) + 1  # a counter per problem code (acquisition.runtime.status)
-            setattr(self.counters, code, n)
+            self.counters.problems[code] += 1
+            n = self.counters.problems[code]
             listed = self._problem_volumes.setdefault(code, []) if volume >= 0 else None
             if listed is not None and len(listed) < SUMMARY_VOLUMES:
                 listed.append(volume)  # bounded: a unit lagging all session must not grow this
         if n in (1, 10, 100) or (n >= 1000 and n % 1000 == 0):
-            self.node.event("warning", code, message if n == 1 else f"{message} ({n} so far)")
+            self.node.event(code, message if n == 1 else f"{message} ({n} so far)")
 
     def _summarise_problems(self) -> None:
         with self._cv:
-            lost = {code: (getattr(self.counters, code), sorted(v)) for code, v in self._problem_volumes.items()}
+            lost = {code: (self.counters.problems[code], sorted(v)) for code, v in self._problem_volumes.items()}
         if lost:
             detail = "; ".join(f"{code} {n}: volumes {v}{' ...' if n > len(v) else ''}" for code, (n, v) in sorted(lost.items()))
-            self.node.event("warning", "sync_summary", f"volumes not assembled or not clean: {detail}")
+            self.node.event(EventCode.SYNC_SUMMARY, f"volumes not assembled or not clean: {detail}")
 
     # ---------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -213,7 +215,7 @@ class ProcessingNode:
             try:
                 self._process(volume, halves)
             except Exception as exc:  # a failing volume is reported; the node carries on
-                self._problem("processing_error", f"volume {volume}: {type(exc).__name__}: {exc}", volume)
+                self._problem(EventCode.PROCESSING_ERROR, f"volume {volume}: {type(exc).__name__}: {exc}", volume)
             self._status()
         self._publish_locs(*self.pipeline.localize())
 

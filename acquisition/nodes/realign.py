@@ -27,6 +27,7 @@ import threading
 from acquisition.config import SessionConfig, acquisition_mode
 from acquisition.nodes.control import CommandError, encode_command, parse_reply
 from acquisition.runtime.node import Node
+from acquisition.runtime.vocabulary import EventCode
 from drivers.unit.settings import LinkMode
 from recordings import frame, topics
 
@@ -67,7 +68,7 @@ class Realigner:
             h = frame.decode(sample.payload.to_bytes()).header
         except frame.FrameError:
             return
-        if h.get("code") == "missed_trigger" and h.get("node") in self.slaves and self.node.accepts(h):
+        if h.get("code") == EventCode.MISSED_TRIGGER and h.get("node") in self.slaves and self.node.accepts(h):
             self._pending.put(h["node"])
 
     def _work(self) -> None:
@@ -75,7 +76,7 @@ class Realigner:
             try:
                 self.realign(slave)
             except CommandError as exc:
-                self.node.event("warning", "realign_failed", f"{slave} missed a trigger and could not be realigned: {exc}; its volumes stay unpaired")
+                self.node.event(EventCode.REALIGN_FAILED, f"{slave} missed a trigger and could not be realigned: {exc}; its volumes stay unpaired")
 
     def realign(self, slave: str) -> list[int]:
         """Hold the master, re-arm ``slave`` at the next volume, resume; the volumes lost."""
@@ -91,8 +92,7 @@ class Realigner:
         self.realigned.append(lost)
         after = f"re-armed at volume {held_after + 1}" if held_after + 1 < self.volumes else "left idle: the session ended there"
         self.node.event(
-            "warning",
-            "trigger_realigned",
+            EventCode.TRIGGER_REALIGNED,
             f"{slave} missed a trigger (misaligned from volume {first}): the master held after volume {held_after}, the slave was {after}, the master resumed; the gap cost {len(lost)} volume(s): {lost}",
         )
         return lost

@@ -46,10 +46,12 @@ from acquisition.runtime.network import received_bytes
 from acquisition.runtime.node import Node, query_config
 from acquisition.runtime.status import RecorderCounters
 from acquisition.runtime.version import software_version
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, topics
 from recordings.mcap_io import FrameWriter
 from recordings.storage import DiskSignal, DiskWatch
 from recordings.viz import write_views
+from recordings.vocabulary import FrameKind
 
 log = logging.getLogger(__name__)
 
@@ -157,7 +159,7 @@ class Recorder:
         self._sub = z.declare_subscriber(topics.everything(session_name), self._receive, allowed_origin=zenoh.Locality.REMOTE)
         self._wx = self.node.thread(self._write, "recorder-writer")
         self._fetch_config(z)
-        self.node.state = "recording"
+        self.node.state = NodeState.RECORDING
         log.info("%s: recording session %s to %s (%s)", node_name, session_name, out, compression)
 
     @property
@@ -175,7 +177,7 @@ class Recorder:
                 # wait on the queue, not later by the writer (the CRC releases the GIL)
                 self._queue.put((str(sample.key_expr), time.time_ns(), data, _checked(data)), len(data))
             except BaseException as exc:  # noqa: BLE001 - zenoh would only log it
-                self.node.fail("node_error", f"{self.node.name}: receiving failed: {type(exc).__name__}: {exc}")
+                self.node.fail(EventCode.NODE_ERROR, f"{self.node.name}: receiving failed: {type(exc).__name__}: {exc}")
 
     # -- write: queue -> MCAP
     def _write(self) -> None:
@@ -228,11 +230,11 @@ class Recorder:
         f = _checked(data) if checked is None else checked
         if isinstance(f, frame.FrameError):
             self.node.counters.bad_frames[f.reason] += 1
-            self.node.report("warning", "bad_frame", f.reason, f"{key}: {f}")
+            self.node.report(EventCode.BAD_FRAME, f.reason, f"{key}: {f}")
             return
         if not self.node.accepts(f.header):
             return
-        if f.kind == "config":
+        if f.kind == FrameKind.CONFIG:
             # the same frame may come twice: published, and answered to our query
             if f.seq in self._config_seqs:
                 return
@@ -240,7 +242,7 @@ class Recorder:
         self.writer.write_frame(key, data, log_time, f.header["stamp_ns"], f.header, f.crc32)
         self._unflushed += 1
         self._account(key, f, len(data))
-        if f.kind == "config" and not self._config_written:
+        if f.kind == FrameKind.CONFIG and not self._config_written:
             self._session_metadata(key, f)
         try:
             write_views(self.writer, f, log_time)
@@ -248,19 +250,19 @@ class Recorder:
             raise
         except Exception as exc:  # a frame whose fields do not make a view: recorded, not shown
             self.node.counters.view_errors[f.kind] += 1
-            self.node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no /viz view ({type(exc).__name__}: {exc})")
+            self.node.report(EventCode.VIEW_ERROR, f.kind, f"{key} seq {f.seq}: no /viz view ({type(exc).__name__}: {exc})")
 
     def _account(self, key: str, f: frame.Frame, size: int) -> None:
         seq = f.seq
         node = f.header.get("node")
-        stream = (key, node if isinstance(node, str) else None) if f.kind == "event" else (key, None)  # events: one seq per node
+        stream = (key, node if isinstance(node, str) else None) if f.kind == FrameKind.EVENT else (key, None)  # events: one seq per node
         expected = self._next_seq.get(stream, 0)
         if seq > expected:
             self.node.counters.lost += seq - expected  # a gap in seq is a loss (SPEC section 4)
-            self.node.report("warning", "frames_lost", key, f"{key}: {seq - expected} frame(s) missing before seq {seq}")
+            self.node.report(EventCode.FRAMES_LOST, key, f"{key}: {seq - expected} frame(s) missing before seq {seq}")
         elif seq < expected:  # a publisher's seq only grows: this frame is repeated or out of place
             self.node.counters.out_of_order += 1
-            self.node.report("warning", "frames_out_of_order", key, f"{key}: seq {seq} after seq {expected - 1}")
+            self.node.report(EventCode.FRAMES_OUT_OF_ORDER, key, f"{key}: seq {seq} after seq {expected - 1}")
         self._next_seq[stream] = max(expected, seq + 1)
         self.stats.last_seq[key] = self._next_seq[stream] - 1
         self.stats.frames[key] += 1
@@ -273,8 +275,8 @@ class Recorder:
         try:
             SessionConfig.from_dict(f.header["config"], source=f"{key} seq {f.seq}")
         except ConfigError as exc:
-            self.node.counters.bad_frames["config"] += 1
-            self.node.report("warning", "bad_frame", "config", f"{key} seq {f.seq}: not a session config, no session metadata from it ({exc})")
+            self.node.counters.bad_frames[FrameKind.CONFIG] += 1
+            self.node.report(EventCode.BAD_FRAME, FrameKind.CONFIG, f"{key} seq {f.seq}: not a session config, no session metadata from it ({exc})")
             return
         self.writer.set_session(json.dumps(f.header["config"]))
         self._config_written = True
@@ -299,7 +301,7 @@ class Recorder:
             self._hold(self._syncing.popleft()[1])
         signal = self._disk.update(self.writer.bytes_written, now)
         if signal is DiskSignal.LOW:
-            self.node.event("warning", "disk_low", self._disk.describe())
+            self.node.event(EventCode.DISK_LOW, self._disk.describe())
         elif signal is DiskSignal.STOP:
             self._end(f"the disk is nearly full ({self._disk.describe()})")
             return
@@ -326,7 +328,7 @@ class Recorder:
                 kept = f"the file could not be finished ({_describe_os_error(exc)}) and {cut}"
         n = sum(self.stats.frames.values())
         self.node.fail(
-            "recording_failed",
+            EventCode.RECORDING_FAILED,
             f"{self.out}: recording stopped: {reason}; {n} frames written, {kept}",
             file=str(self.out),
             reason=reason,
@@ -345,7 +347,7 @@ class Recorder:
         n.max_backlog_bytes = self.stats.max_backlog_bytes
         if backlog > BEHIND_WARNING * QUEUE_BYTES and not self._warned:
             self._warned = True
-            self.node.event("warning", "recorder_behind", f"{self.out}: the disk is not keeping up, {backlog / 2**20:.0f} MiB queued; the sources are being slowed")
+            self.node.event(EventCode.RECORDER_BEHIND, f"{self.out}: the disk is not keeping up, {backlog / 2**20:.0f} MiB queued; the sources are being slowed")
         elif backlog < 0.25 * QUEUE_BYTES:
             self._warned = False
         self.node.publish_status()
@@ -377,6 +379,6 @@ class Recorder:
             self._guarded(self.writer.close)
         if not self.failed.is_set():
             self._hold(self.stats.last_seq)
-            self.node.state = "closed"
+            self.node.state = NodeState.CLOSED
         self.node.on_own_event = None
         self.node.close()

@@ -21,6 +21,7 @@ from acquisition.runtime.errors import RunFailure
 from acquisition.runtime.network import open_session
 from acquisition.runtime.node import Node, live_nodes
 from acquisition.runtime.status import ReplayCounters
+from acquisition.runtime.vocabulary import NodeState
 from recordings import frame, topics
 from recordings.mcap_io import iter_frames
 from recordings.replay import acquired, frame_messages, paced, renamed
@@ -48,7 +49,7 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
 
         queryable = z.declare_queryable(topics.config(session), answer)
         _wait_for_consumers(node, session, asked)
-        node.state = "replaying"
+        node.state = NodeState.REPLAYING
         sent = 0
         last: dict[str, int] = {}  # the last seq sent of each data key, to wait for
         messages = frame_messages(iter_frames(path))
@@ -70,7 +71,7 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
                 node.publish_status()
             # Large frames live in this process's shared memory until the consumers take them.
             failed = node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)
-            node.state = "stopped" if not stop.is_set() else "interrupted"
+            node.state = NodeState.STOPPED if not stop.is_set() else NodeState.INTERRUPTED
         finally:
             queryable.undeclare()
             node.close()
@@ -102,7 +103,7 @@ def _wait_for_consumers(node: Node, session: str, asked: threading.Event) -> Non
             h = frame.decode(sample.payload.to_bytes()).header
         except frame.FrameError:
             return
-        if str(h.get("node")).startswith("processing") and h.get("state") == "running" and node.accepts(h):
+        if str(h.get("node")).startswith("processing") and h.get("state") == NodeState.RUNNING and node.accepts(h):
             running.set()
 
     sub = node.z.declare_subscriber(topics.status(session, "*"), on_status)

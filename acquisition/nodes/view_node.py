@@ -18,6 +18,7 @@ import foxglove
 from acquisition.runtime.network import open_session, received_bytes
 from acquisition.runtime.node import Node
 from acquisition.runtime.status import ViewCounters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, topics
 from recordings.viz import VIZ_TOPICS, message_encoding, viz_messages, viz_schema
 
@@ -63,7 +64,7 @@ class LiveView:
         except frame.FrameError as exc:
             with self.lock:
                 node.counters.bad_frames += 1
-            node.report("warning", "bad_frame", exc.reason, f"{key}: {exc}")
+            node.report(EventCode.BAD_FRAME, exc.reason, f"{key}: {exc}")
             return
         try:
             with self.lock:
@@ -75,7 +76,7 @@ class LiveView:
         except Exception as exc:  # noqa: BLE001 - fields that make no view
             with self.lock:
                 node.counters.view_errors += 1
-            node.report("warning", "view_error", f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
+            node.report(EventCode.VIEW_ERROR, f.kind, f"{key} seq {f.seq}: no view ({type(exc).__name__}: {exc})")
 
 
 def run_view(
@@ -98,7 +99,7 @@ def run_view(
         keys = [topics.volume(session, "*"), topics.motion(session), topics.truth(session), topics.loc(session), topics.event(session), topics.status(session, "*")]
         subs = [z.declare_subscriber(k, lambda sample: live.take(str(sample.key_expr), received_bytes(sample.payload))) for k in keys]
         node.wait_for_recorder(recorder_wait_s)  # if one is coming: its first status would be lost
-        node.state = "running"
+        node.state = NodeState.RUNNING
         try:
             while not stop.wait(0.5):
                 with live.lock:
@@ -106,7 +107,7 @@ def run_view(
         finally:
             for s in subs:
                 s.undeclare()
-            node.state = "stopped"
+            node.state = NodeState.STOPPED
             node.close()
             view.stop()
     return 0

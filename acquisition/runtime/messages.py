@@ -16,6 +16,7 @@ import numpy as np
 from acquisition.config import MotionCorrection, SessionConfig
 from drivers.unit.interface import Block
 from recordings import frame, tables, topics
+from recordings.vocabulary import FrameKind
 
 
 class Sequencer:
@@ -40,7 +41,7 @@ def new_run_id() -> str:
     return secrets.token_hex(6)
 
 
-def common_header(kind: str, session: str, seq: int, stamp_ns: int | None = None, run: str | None = None) -> dict:
+def common_header(kind: FrameKind, session: str, seq: int, stamp_ns: int | None = None, run: str | None = None) -> dict:
     """The keys every frame starts with; ``run`` (the acquisition run it belongs to) when known."""
     h = {"kind": kind, "session": session, "seq": seq, "stamp_ns": time.time_ns() if stamp_ns is None else stamp_ns}
     if run is not None:
@@ -88,19 +89,19 @@ def loc_frame(common: dict, volume: int, rows: np.ndarray) -> bytes:
 Encoder = Callable[[dict], bytes]  # the common header in, the frame out
 
 
-def volume_result_frames(session: str, volume: int, result, grid, n_tx: int, with_iq: bool) -> list[tuple[str, str, Encoder]]:
+def volume_result_frames(session: str, volume: int, result, grid, n_tx: int, with_iq: bool) -> list[tuple[str, FrameKind, Encoder]]:
     """The frames of one processed volume as (key, kind, encoder): its B-mode volume, its
     IQ volume with ``with_iq``, its motion estimate where one ran. ``result``: a
     :class:`acquisition.session.pipeline.VolumeResult`. The live processing node and the offline
     reprocessing write these same frames; each gives the header (and so the seq)."""
     modes = (("bmode", result.bmode),) + ((("iq", result.iq),) if with_iq else ())
-    out = [(topics.volume(session, mode), "volume", partial(volume_frame, volume=volume, mode=mode, grid=grid, n_tx=n_tx, data=data)) for mode, data in modes]
+    out = [(topics.volume(session, mode), FrameKind.VOLUME, partial(volume_frame, volume=volume, mode=mode, grid=grid, n_tx=n_tx, data=data)) for mode, data in modes]
     if result.stage != MotionCorrection.NONE:
-        out.append((topics.motion(session), "motion", partial(motion_frame, volume=volume, matrix=result.matrix, stage=result.stage, quality=result.quality)))
+        out.append((topics.motion(session), FrameKind.MOTION, partial(motion_frame, volume=volume, matrix=result.matrix, stage=result.stage, quality=result.quality)))
     return out
 
 
-def loc_result_frames(session: str, locs) -> list[tuple[int, int, str, str, Encoder]]:
+def loc_result_frames(session: str, locs) -> list[tuple[int, int, str, FrameKind, Encoder]]:
     """The loc frames of a localized ensemble ``locs`` (volume, rows) as (volume, rows
     found, key, kind, encoder)."""
-    return [(volume, len(rows), topics.loc(session), "loc", partial(loc_frame, volume=volume, rows=rows)) for volume, rows in locs]
+    return [(volume, len(rows), topics.loc(session), FrameKind.LOC, partial(loc_frame, volume=volume, rows=rows)) for volume, rows in locs]

@@ -138,7 +138,7 @@ def received_bytes(payload: zenoh.ZBytes) -> bytes:
     """A received payload as bytes, in one copy. A shared-memory payload is copied out with
     ``bytes(ZShm)``, a single memcpy: ``ZBytes.to_bytes`` zero-fills its new buffer before
     copying into it, a second pass over 3.5 MB of channel data (docs/benchmarks.md,
-    issue 12)."""
+    "zenoh between processes")."""
     shm = payload.as_shm()
     return bytes(shm) if shm is not None else payload.to_bytes()
 

@@ -28,7 +28,9 @@ from acquisition.runtime.errors import RunFailure
 from acquisition.runtime.messages import Sequencer, common_header
 from acquisition.runtime.network import SharedMemory
 from acquisition.runtime.status import Counters
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, topics
+from recordings.vocabulary import FrameKind
 
 log = logging.getLogger(__name__)
 
@@ -101,11 +103,11 @@ class Node:
         self.counters = counters if counters is not None else Counters()  # its kind's (acquisition.runtime.status)
         self.rates: dict[str, float] = {}
         self.info: dict[str, str] = {}  # what the node states about itself in each status (e.g. its compute backend)
-        self.state = "starting"
+        self.state = NodeState.STARTING
         self.failed = threading.Event()
         self.failure: NodeFailed | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._shm = SharedMemory(on_unavailable=lambda why: self.event("warning", "no_shared_memory", f"{self.name}: large frames go over TCP, slower: {why}"))
+        self._shm = SharedMemory(on_unavailable=lambda why: self.event(EventCode.NO_SHARED_MEMORY, f"{self.name}: large frames go over TCP, slower: {why}"))
         self._lock = threading.Lock()
         self._event_lock = threading.Lock()
         self._throttle = _Throttle(THROTTLE_PERIOD_S)
@@ -133,7 +135,7 @@ class Node:
         if self.run is None or run is None or run == self.run:
             return True
         self.counters.other_run += 1
-        self.report("warning", "other_run", "", f"frames of run {header.get('run')!r} on session {self.session_name!r} (this is run {self.run!r}): ignored")
+        self.report(EventCode.OTHER_RUN, "", f"frames of run {header.get('run')!r} on session {self.session_name!r} (this is run {self.run!r}): ignored")
         return False
 
     # ---------------------------------------------------------------- publishing
@@ -166,7 +168,7 @@ class Node:
         if self.wait_for_subscribers(topics.config(self.session_name), timeout_s):
             log.info("%s: a recorder's subscription reached it after %.2f s", self.name, time.monotonic() - t0)
             return True
-        self.event("warning", "no_recorder", f"no recorder's subscription reached {self.name} within {timeout_s:g} s; going on (its first status may be missing from the recording)")
+        self.event(EventCode.NO_RECORDER, f"no recorder's subscription reached {self.name} within {timeout_s:g} s; going on (its first status may be missing from the recording)")
         return False
 
     def prepare_shared_memory(self, frame_bytes: int) -> None:
@@ -176,45 +178,45 @@ class Node:
     def put(self, key: str, data: bytes) -> None:
         self.publisher(key).put(self._shm.payload(data))
 
-    def header(self, kind: str, key: str) -> dict:
+    def header(self, kind: FrameKind, key: str) -> dict:
         """The common header keys (with this node's run), taking the next ``seq`` of ``key``."""
         with self._lock:
             seq = self.seq(key)
         return common_header(kind, self.session_name, seq, run=self.run)
 
-    def event(self, level: str, code: str, message: str, **extra) -> bytes:
-        """Publish an event (``extra``: more header keys); returns its frame (a recorder
-        also writes its own). Safe from several threads: a seq is taken and sent under
-        one lock, so they go out in order."""
+    def event(self, code: EventCode, message: str, **extra) -> bytes:
+        """Publish an event at its code's level (``extra``: more header keys); returns its
+        frame (a recorder also writes its own). Safe from several threads: a seq is taken
+        and sent under one lock, so they go out in order."""
         key = topics.event(self.session_name)
         with self._event_lock:
-            h = {**self.header("event", f"{key}#{self.name}"), "node": self.name, "level": level, "code": code, "message": message, **extra}
+            h = {**self.header(FrameKind.EVENT, f"{key}#{self.name}"), "node": self.name, "level": code.level, "code": code, "message": message, **extra}
             data = frame.encode(h)
             self.put(key, data)
-        log.debug("%s: event %s %s: %s", self.name, level, code, message)
+        log.debug("%s: event %s %s: %s", self.name, code.level, code, message)
         if self.on_own_event is not None:
             self.on_own_event(data)
         return data
 
-    def report(self, level: str, code: str, reason: str, message: str) -> None:
+    def report(self, code: EventCode, reason: str, message: str) -> None:
         """A throttled event: at most one per (code, reason) per THROTTLE_PERIOD_S; the next
         one carries ``count``, how many happened since the last report. For what a peer can
         send in a flood (bad frames, frames of another run, views that fail)."""
         with self._event_lock:
-            offered = self._throttle.offer((level, code, reason), message, time.monotonic())
+            offered = self._throttle.offer((code, reason), message, time.monotonic())
         if offered is not None:
-            self._send_report(level, code, reason, *offered)
+            self._send_report(code, reason, *offered)
 
-    def _send_report(self, level: str, code: str, reason: str, count: int, message: str) -> None:
+    def _send_report(self, code: EventCode, reason: str, count: int, message: str) -> None:
         text = message if count == 1 else f"{message} ({count} since the last report)"
-        self.event(level, code, text, reason=reason, count=count)
+        self.event(code, text, reason=reason, count=count)
 
     def flush_reports(self, everything: bool = False) -> None:
         """Send the held-back counts whose period has passed (all of them at the end)."""
         with self._event_lock:
             due = self._throttle.due(time.monotonic(), everything)
-        for (level, code, reason), count, message in due:
-            self._send_report(level, code, reason, count, message)
+        for (code, reason), count, message in due:
+            self._send_report(code, reason, count, message)
 
     def publish_status(self, force: bool = False) -> None:
         """Publish ``status`` if a period has passed since the last one (or ``force``)."""
@@ -224,7 +226,7 @@ class Node:
         self._last_status = now
         self.flush_reports()
         key = topics.status(self.session_name, self.name)
-        h = {**self.header("status", key), "node": self.name, "state": self.state, "counters": self.counters.wire(), "rates": dict(self.rates)}
+        h = {**self.header(FrameKind.STATUS, key), "node": self.name, "state": self.state, "counters": self.counters.wire(), "rates": dict(self.rates)}
         if self.info:
             h["info"] = dict(self.info)
         self.put(key, frame.encode(h))
@@ -239,20 +241,21 @@ class Node:
             try:
                 target()
             except BaseException as exc:  # noqa: BLE001 - every failure must reach an event
-                self.fail("node_error", f"{self.name}: thread {name} failed: {type(exc).__name__}: {exc}")
+                self.fail(EventCode.NODE_ERROR, f"{self.name}: thread {name} failed: {type(exc).__name__}: {exc}")
 
         t = threading.Thread(target=run, name=name, daemon=True)
         t.start()
         return t
 
-    def fail(self, code: str, message: str, **extra) -> None:
-        """The node cannot go on: an ``error`` event, state "failed", and :attr:`failed`
-        set for the main loop, which then ends with exit 1 (the first failure is kept)."""
+    def fail(self, code: EventCode, message: str, **extra) -> None:
+        """The node cannot go on: the event of ``code`` (an error-level one), state
+        "failed", and :attr:`failed` set for the main loop, which then ends with exit 1
+        (the first failure is kept)."""
         if self.failure is None:
             self.failure = NodeFailed(message)
-        self.state = "failed"
+        self.state = NodeState.FAILED
         try:
-            self.event("error", code, message, **extra)
+            self.event(code, message, **extra)
             self.publish_status(force=True)
         finally:
             self.failed.set()
@@ -304,7 +307,7 @@ class Node:
         def waits_for(consumer: str, key: str) -> bool:
             return consumer.startswith("recorder") or (consumer.startswith("processing") and "/rf/" in key)
 
-        self.state = "draining"
+        self.state = NodeState.DRAINING
         self.publish_status(force=True)
         s = self.session_name
         subs = [self.z.declare_subscriber(topics.status(s, "*"), on_status), self.z.liveliness().declare_subscriber(topics.alive(s, "*", "*"), on_alive, history=True)]
@@ -316,7 +319,7 @@ class Node:
                     deadline = min(deadline, time.monotonic() + STOPPED_GRACE_S)
                 time.sleep(0.05)
                 elapsed = time.monotonic() - t0
-                active = [c for c in list(consumers) if states.get(c) != "failed" and any(waits_for(c, k) for k in last)]
+                active = [c for c in list(consumers) if states.get(c) != NodeState.FAILED and any(waits_for(c, k) for k in last)]
                 if active and all(held.get((c, k), -1) >= seq for c in active for k, seq in last.items() if waits_for(c, k)):
                     break
                 if not active and elapsed > linger_s:
@@ -324,9 +327,9 @@ class Node:
         finally:
             for sub in subs:
                 sub.undeclare()
-            self.state = "stopped"
+            self.state = NodeState.STOPPED
             self.publish_status(force=True)
-        return sorted(c for c, state in states.items() if state == "failed" and any(waits_for(c, k) for k in last))
+        return sorted(c for c, state in states.items() if state == NodeState.FAILED and any(waits_for(c, k) for k in last))
 
     def close(self) -> None:
         """Say goodbye (the held-back reports, a final status), withdraw the liveliness token."""

@@ -6,7 +6,8 @@ A node counts into the fields of its kind's dataclass; its status frame carries
 a reader takes a frame's counters back with :meth:`Counters.parse`. Both sides name a
 counter by the same attribute, so a renamed or misspelt counter is an ``AttributeError``
 (the classes have slots), never a silent 0. A family (a counter per key, reason or kind)
-is a ``Counter`` field whose entries go on the wire as ``<prefix><name>``.
+is a ``Counter`` field whose entries go on the wire as ``<prefix><name>``; a fixed family
+(a counter per event code) always carries each of its keys, each on the wire by its name.
 """
 
 from __future__ import annotations
@@ -15,11 +16,17 @@ from collections import Counter
 from dataclasses import dataclass, field, fields
 from typing import Self
 
+from acquisition.runtime.vocabulary import SYNC_PROBLEMS, EventCode
+
 HELD_SEQ = "held_seq:"  # the family of the last seq of each key a consumer holds (SPEC section 9.4)
 
 
 def _family(prefix: str):
     return field(default_factory=Counter, metadata={"prefix": prefix})
+
+
+def _fixed(keys: tuple[str, ...]):
+    return field(default_factory=lambda: Counter(dict.fromkeys(keys, 0)), metadata={"keys": keys})
 
 
 @dataclass(slots=True)
@@ -34,11 +41,12 @@ class Counters:
         out: dict[str, int] = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            prefix = f.metadata.get("prefix")
-            if prefix is None:
+            if "keys" in f.metadata:
+                out.update({str(k): value[k] for k in f.metadata["keys"]})
+            elif "prefix" in f.metadata:  # a copy first: a receiving thread may add a key meanwhile
+                out.update({f.metadata["prefix"] + k: n for k, n in dict(value).items()})
+            else:
                 out[f.name] = value
-            else:  # a copy first: a receiving thread may add a key meanwhile
-                out.update({prefix + k: n for k, n in dict(value).items()})
         return out
 
     @classmethod
@@ -49,13 +57,17 @@ class Counters:
         c = cls()
         if not isinstance(wire, dict):
             return c
-        plain = {f.name for f in fields(cls) if "prefix" not in f.metadata}
+        plain = {f.name for f in fields(cls) if not f.metadata}
+        fixed = {k: getattr(c, f.name) for f in fields(cls) if "keys" in f.metadata for k in f.metadata["keys"]}
         families = [(f.metadata["prefix"], getattr(c, f.name)) for f in fields(cls) if "prefix" in f.metadata]
         for k, v in wire.items():
             if not isinstance(k, str) or not isinstance(v, int) or isinstance(v, bool):
                 continue
             if k in plain:
                 setattr(c, k, v)
+                continue
+            if k in fixed:
+                fixed[k][k] = v
                 continue
             for prefix, family in families:
                 if k.startswith(prefix):
@@ -105,15 +117,7 @@ class ProcessingCounters(Counters):
     queued: int = 0
     unfiltered: int = 0  # volumes the clutter filter could not use
     bad_frame: int = 0
-    # one per sync problem (acquisition.session.sync) and per failed volume, named by its event code
-    missed_trigger: int = 0
-    trigger_mismatch: int = 0
-    incomplete: int = 0
-    duplicate: int = 0
-    late: int = 0
-    clock_drift: int = 0
-    clock_offset: int = 0
-    processing_error: int = 0
+    problems: Counter[EventCode] = _fixed((*SYNC_PROBLEMS, EventCode.PROCESSING_ERROR))  # code -> how many: sync problems (acquisition.session.sync), volumes that failed
 
 
 @dataclass(slots=True)

@@ -13,6 +13,7 @@ from drivers.sim.backend import SimulatedUnit, simulated_units
 from drivers.sim.cache import RenderedSession, render_session
 from drivers.sim.simulator import SessionPhysics
 from drivers.unit.interface import Block, BlockCorrupt
+from recordings.vocabulary import FrameKind
 
 
 def session_physics(cfg: SessionConfig) -> SessionPhysics:
@@ -74,12 +75,12 @@ def simulate_to_dir(cfg: SessionConfig, out: Path, progress: Callable[[int, int]
                 continue
             if block is None:
                 break
-            common = messages.common_header("rf", cfg.name, seq(f"rf/{name}"), block.trigger_ns[0])
+            common = messages.common_header(FrameKind.RF, cfg.name, seq(f"rf/{name}"), block.trigger_ns[0])
             _write(out / f"rf-{name}-{block.volume}.ulaf", messages.rf_frame(common, block))
             frames += 1
     for k in range(cfg.volumes):
         pose, rows = rendered.truth(k)
-        _write(out / f"truth-{k}.ulaf", messages.truth_frame(messages.common_header("truth", cfg.name, seq("truth")), k, pose, rows))
+        _write(out / f"truth-{k}.ulaf", messages.truth_frame(messages.common_header(FrameKind.TRUTH, cfg.name, seq("truth")), k, pose, rows))
         frames += 1
     for unit in units.values():
         unit.close()

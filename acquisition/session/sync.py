@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from acquisition.runtime.vocabulary import EventCode
 from drivers.unit.settings import UnitSettings
 
 # How many newer volumes a half waits for its partner: the two units' readouts drift
@@ -29,12 +30,11 @@ DEFAULT_MAX_PENDING = 64
 DRIFT_TOLERANCE_PPM = 50.0
 OFFSET_TOLERANCE_NS = 1000.0
 MIN_FIT_SPAN_NS = 1e6  # below 1 ms of triggers, 1 ns ticks cannot resolve 50 ppm well
-PROBLEM_CODES = ("missed_trigger", "trigger_mismatch", "incomplete", "duplicate", "late", "clock_drift", "clock_offset")  # event codes too
 
 
 @dataclass(frozen=True)
 class SyncProblem:
-    code: str  # one of PROBLEM_CODES
+    code: EventCode  # one of acquisition.runtime.vocabulary.SYNC_PROBLEMS
     volume: int
     units: tuple[str, ...]
     message: str
@@ -65,11 +65,11 @@ class VolumeAssembler:
         done: list[tuple[int, dict[str, np.ndarray]]] = []
         problems: list[SyncProblem] = []
         if volume < self._closed_below or volume in self._closed:
-            problems.append(SyncProblem("late", volume, (unit,), f"unit {unit}: block of volume {volume} arrived after the volume was closed; dropped"))
+            problems.append(SyncProblem(EventCode.LATE, volume, (unit,), f"unit {unit}: block of volume {volume} arrived after the volume was closed; dropped"))
             return done, problems
         p = self._pending.setdefault(volume, _Pending())
         if unit in p.payload:
-            problems.append(SyncProblem("duplicate", volume, (unit,), f"unit {unit}: a second block for volume {volume}; the first is kept"))
+            problems.append(SyncProblem(EventCode.DUPLICATE, volume, (unit,), f"unit {unit}: a second block for volume {volume}; the first is kept"))
             return done, problems
         p.trigger_ns[unit] = tuple(int(t) for t in trigger_ns)
         p.payload[unit] = payload
@@ -95,7 +95,7 @@ class VolumeAssembler:
                 break
             p = self._pending.pop(v)
             missing = tuple(u for u in self.units if u not in p.payload)
-            problems.append(SyncProblem("incomplete", v, missing, f"volume {v}: no block from unit(s) {', '.join(missing)}; the volume is dropped"))
+            problems.append(SyncProblem(EventCode.INCOMPLETE, v, missing, f"volume {v}: no block from unit(s) {', '.join(missing)}; the volume is dropped"))
             self._close(v)
         if newest is not None and newest - self.max_pending + 1 > self._closed_below:
             # older volumes are past waiting for: a block of one now is late (bounded memory)
@@ -121,13 +121,13 @@ def _mismatch(volume: int, trigger_ns: dict[str, tuple[int, ...]]) -> SyncProble
         u = late[0]
         i = next(k for k, (a, b) in enumerate(zip(trigger_ns[u], earliest)) if a != b)
         return SyncProblem(
-            "missed_trigger",
+            EventCode.MISSED_TRIGGER,
             volume,
             (u,),
             f"volume {volume}: unit {u} missed a trigger (its transmit {i} fired {(trigger_ns[u][i] - earliest[i]) / 1e3:.1f} us after the other unit's); the halves are not joined",
         )
     detail = ", ".join(f"{u} {trigger_ns[u][0]}" for u in units)
-    return SyncProblem("trigger_mismatch", volume, units, f"volume {volume}: the units' blocks belong to different triggers (first trigger_ns {detail}); dropped")
+    return SyncProblem(EventCode.TRIGGER_MISMATCH, volume, units, f"volume {volume}: the units' blocks belong to different triggers (first trigger_ns {detail}); dropped")
 
 
 class ClockMonitor:
@@ -143,7 +143,7 @@ class ClockMonitor:
         self._t0: int | None = None
         self._sums: dict[str, np.ndarray] = {}  # n, sx, sy, sxx, sxy (x: ns since t0, y: residual ns)
         self._span: dict[str, tuple[int, int]] = {}
-        self._reported: set[tuple[str, str]] = set()
+        self._reported: set[tuple[str, EventCode]] = set()
 
     def add(self, unit: str, trigger_ns, unit_clock_ns) -> list[SyncProblem]:
         trig = np.asarray(trigger_ns, np.int64)
@@ -173,15 +173,17 @@ class ClockMonitor:
             return []
         offset, drift = fit
         problems = []
-        if abs(drift) > self.drift_tolerance_ppm and (unit, "clock_drift") not in self._reported:
-            self._reported.add((unit, "clock_drift"))
+        if abs(drift) > self.drift_tolerance_ppm and (unit, EventCode.CLOCK_DRIFT) not in self._reported:
+            self._reported.add((unit, EventCode.CLOCK_DRIFT))
             problems.append(
-                SyncProblem("clock_drift", -1, (unit,), f"unit {unit}: clock drifts {drift:+.1f} ppm against the master beyond its calibration (tolerance {self.drift_tolerance_ppm:g} ppm)")
+                SyncProblem(EventCode.CLOCK_DRIFT, -1, (unit,), f"unit {unit}: clock drifts {drift:+.1f} ppm against the master beyond its calibration (tolerance {self.drift_tolerance_ppm:g} ppm)")
             )
-        if abs(offset) > self.offset_tolerance_ns and (unit, "clock_offset") not in self._reported:
-            self._reported.add((unit, "clock_offset"))
+        if abs(offset) > self.offset_tolerance_ns and (unit, EventCode.CLOCK_OFFSET) not in self._reported:
+            self._reported.add((unit, EventCode.CLOCK_OFFSET))
             problems.append(
-                SyncProblem("clock_offset", -1, (unit,), f"unit {unit}: clock is {offset / 1e3:+.2f} us off the master beyond its calibration (tolerance {self.offset_tolerance_ns / 1e3:g} us)")
+                SyncProblem(
+                    EventCode.CLOCK_OFFSET, -1, (unit,), f"unit {unit}: clock is {offset / 1e3:+.2f} us off the master beyond its calibration (tolerance {self.offset_tolerance_ns / 1e3:g} us)"
+                )
             )
         return problems
 

@@ -33,6 +33,7 @@ from recordings import frame, topics
 from recordings.mcap_io import FrameWriter, iter_frames
 from recordings.replay import frame_messages
 from recordings.viz import write_views
+from recordings.vocabulary import FrameKind
 
 # In a recording the units' blocks can lie further apart than live (the recorder takes them
 # in as the units' readouts deliver, up to ~70 volumes apart on 2 cores); memory allows more.
@@ -87,7 +88,7 @@ def process_recording(src: Path, dst: Path, with_iq: bool = False, backend: str 
         ThreadPoolExecutor(1) if pipeline.backend == ComputeBackend.CPU else _InThisThread() as prefetch,
     ):
 
-        def put(key: str, kind: str, make, volume: int) -> None:
+        def put(key: str, kind: FrameKind, make, volume: int) -> None:
             data = make(common_header(kind, s, sequencer(key), time.time_ns()))
             _write(out, key, data, frame.decode(data, verify_crc=False), log_time.get(volume, time.time_ns()), time.time_ns())
 

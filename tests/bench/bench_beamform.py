@@ -52,6 +52,7 @@ from drivers.unit.settings import SimSettings
 from processing.acoustics import firing_delays
 from processing.backends import backend_description, resolve_backend
 from processing.beamform import DEFAULT_DECIMATION, BeamformGeometry, BlockBeamformer, VolumeGrid, das_beamform, demodulation_mixer, rf_to_iq
+from recordings.vocabulary import FrameKind
 
 TARGETS = ((0.0, 0.0, 0.02), (0.003, -0.002, 0.015), (-0.004, 0.003, 0.026))
 PYMUST_TARGET, PYMUST_ROWS = 1, 8  # off axis, so a steering error would move its peak
@@ -190,7 +191,7 @@ def _vbeam(cfg, phys, grid: VolumeGrid, runs: int):
     frames = []
     for u in cfg.units:
         block = Block(u.name, 0, 0, tuple(range(seq.n_tx)), (0,) * seq.n_tx, (0,) * seq.n_tx, seq.fs_hz, seq.t0_s, data[u.name], crc32(data[u.name]))  # as a unit sends it: the export checks it
-        frames.append((f"ulaop/{cfg.name}/rf/{u.name}", messages.rf_frame(messages.common_header("rf", cfg.name, 0, 0), block)))
+        frames.append((f"ulaop/{cfg.name}/rf/{u.name}", messages.rf_frame(messages.common_header(FrameKind.RF, cfg.name, 0, 0), block)))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.uff"
         export_uff(frames, array_geometry(cfg), path)

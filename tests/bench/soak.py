@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from acquisition.runtime.status import ProcessingCounters  # noqa: E402
+from acquisition.runtime.vocabulary import EventCode  # noqa: E402
 from recordings import frame, topics  # noqa: E402
 from recordings.mcap_io import inspect, iter_frames  # noqa: E402
 
@@ -146,7 +147,7 @@ def main(argv=None) -> dict:
         "gb_recorded": info.bytes / 1e9,
         "latency_to_recorder_ms": percentiles(to_recorder) if to_recorder else None,
         "latency_to_processed_volume_ms": percentiles(to_volume) if to_volume else None,
-        "processing": {k: getattr(final, k) for k in ("assembled", "processed", "skipped", "incomplete", "localizations")},
+        "processing": {**{k: getattr(final, k) for k in ("assembled", "processed", "skipped", "localizations")}, "incomplete": final.problems[EventCode.INCOMPLETE]},
         "memory_mb": {},
         "acquire_summary_mb": summary_mb,
     }

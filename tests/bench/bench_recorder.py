@@ -40,6 +40,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from acquisition.runtime.vocabulary import NodeState  # noqa: E402
 from recordings import frame, topics  # noqa: E402
 
 SESSION = "benchrec"
@@ -229,7 +230,7 @@ def recorder(n: int, total_bytes: int, directory: Path, tree: Path = REPO) -> di
 
     def on_status(sample) -> None:
         h = frame.decode(sample.payload.to_bytes()).header
-        if h["state"] == "closed":
+        if h["state"] == NodeState.CLOSED:
             closed.append(h["stamp_ns"])
 
     pubs = [

@@ -25,6 +25,7 @@ from acquisition.runtime.network import open_session
 from acquisition.runtime.vocabulary import EventCode
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames, read_metadata
+from recordings.vocabulary import Level
 from tests.nodes import free_endpoint
 
 QUICK = load_config(builtin_config_path("quick"))
@@ -32,7 +33,7 @@ S = QUICK.name
 
 
 def good_event(seq: int) -> tuple[str, bytes]:
-    h = {"kind": "event", "session": S, "seq": seq, "stamp_ns": time.time_ns(), "node": "tester", "level": "info", "code": "ping", "message": f"good {seq}"}
+    h = {"kind": "event", "session": S, "seq": seq, "stamp_ns": time.time_ns(), "node": "tester", "level": Level.INFO, "code": "ping", "message": f"good {seq}"}
     return topics.event(S), frame.encode(h)
 
 
@@ -133,8 +134,8 @@ def test_a_flood_of_bad_frames_makes_one_event_per_second_carrying_the_count(zse
 
 def test_frames_of_another_run_are_counted_and_not_recorded(zsession, tmp_path):
     rec = Recorder(zsession, S, tmp_path / "r.mcap", run="run-one")
-    mine = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-one", "node": "n", "level": "info", "code": "c", "message": "m"})
-    theirs = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-two", "node": "n", "level": "info", "code": "c", "message": "m"})
+    mine = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-one", "node": "n", "level": Level.INFO, "code": "c", "message": "m"})
+    theirs = frame.encode({"kind": "event", "session": S, "seq": 0, "stamp_ns": 1, "run": "run-two", "node": "n", "level": Level.INFO, "code": "c", "message": "m"})
     rec.take(topics.event(S), 1, theirs)
     rec.take(topics.event(S), 2, mine)
     rec.stop()

@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from acquisition.runtime.vocabulary import NodeState
 from recordings.frame import (
     ALIGNMENT,
     ALLOWED_DTYPES,
@@ -28,6 +29,7 @@ from recordings.frame import (
     encode,
     peek_header,
 )
+from recordings.vocabulary import Level
 
 FIXED = "<4sHHIIQ"  # magic, version, flags, H, CRC, P: SPEC section 4, offsets 0..23
 COMMON = ("kind", "session", "seq", "stamp_ns")
@@ -61,11 +63,11 @@ EXTRAS = {
     "truth": {"volume": 2, "matrix": np.eye(4).tolist()},
     "status": {
         "node": "process",
-        "state": "running",
+        "state": NodeState.RUNNING,
         "counters": {"rejected": 0, "volumes": 12},
         "rates": {"volumes_hz": 10.5},
     },
-    "event": {"level": "warning", "code": "loss", "message": "rf/B seq 41 missing"},
+    "event": {"level": Level.WARNING, "code": "loss", "message": "rf/B seq 41 missing"},
 }
 assert set(EXTRAS) == set(REQUIRED_KEYS)
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import topics
 from recordings.frame import decode, encode, peek_header
 from recordings.mcap_io import (
@@ -34,6 +35,7 @@ from recordings.mcap_io import (
     repair,
     summarize,
 )
+from recordings.vocabulary import Level
 
 REPO = Path(__file__).resolve().parents[1]
 SESSION = "t"
@@ -75,7 +77,7 @@ def config_frame(seq: int = 0) -> bytes:
 
 def event_frame(seq: int, node: str | None = None) -> bytes:
     header = {"kind": "event", "session": SESSION, "seq": seq, "stamp_ns": T0_NS + seq}
-    header.update(level="info", code="x", message="m")
+    header.update(level=Level.INFO, code="x", message="m")
     if node is not None:
         header["node"] = node
     return encode(header)
@@ -221,8 +223,8 @@ def test_status_events_and_the_voxel_grid_open_in_the_mcap_library_with_their_sc
 
     common = {"session": SESSION, "seq": 0, "stamp_ns": T0_NS}
     frames = [
-        encode({**common, "kind": "status", "node": "driver-A", "state": "running", "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}),
-        encode({**common, "kind": "event", "node": "driver-A", "level": "warning", "code": "block_corrupt", "message": "crc"}),
+        encode({**common, "kind": "status", "node": "driver-A", "state": NodeState.RUNNING, "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}),
+        encode({**common, "kind": "event", "node": "driver-A", "level": Level.WARNING, "code": EventCode.BLOCK_CORRUPT, "message": "crc"}),
         encode({**common, "kind": "volume", "volume": 0, "mode": "bmode", "origin_m": [0.0, 0.0, 0.01], "spacing_m": [1e-4] * 3, "n_tx": 9}, np.zeros((2, 3, 4), np.float32)),
     ]
     path = tmp_path / "s.mcap"
@@ -238,7 +240,7 @@ def test_status_events_and_the_voxel_grid_open_in_the_mcap_library_with_their_sc
     for topic, (encoding, name, schema_encoding) in want.items():
         assert (channels[topic][0], channels[topic][1].name, channels[topic][1].encoding) == (encoding, name, schema_encoding)
     assert json.loads(channels["/viz/status"][1].data)["title"] == "ulaop.Status"
-    assert status == [{"stamp_ns": T0_NS, "node": "driver-A", "state": "running", "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}]
+    assert status == [{"stamp_ns": T0_NS, "node": "driver-A", "state": NodeState.RUNNING, "counters": {"blocks": 3}, "rates": {"volumes_per_s": 1.5}}]
 
 
 def test_a_viz_message_with_a_real_foxglove_schema_is_recorded(tmp_path):

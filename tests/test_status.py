@@ -64,11 +64,11 @@ def test_the_processing_nodes_problems_go_out_each_by_its_code():
     c = ProcessingCounters(blocks=5)
     c.problems[EventCode.LATE] += 2
     wire = c.wire()
-    assert list(wire)[-8:] == ["missed_trigger", "trigger_mismatch", "incomplete", "duplicate", "late", "clock_drift", "clock_offset", "processing_error"]
-    assert (wire["late"], wire["incomplete"], wire["blocks"]) == (2, 0, 5)
+    assert list(wire)[-8:] == [*SYNC_PROBLEMS, EventCode.PROCESSING_ERROR]
+    assert (wire[EventCode.LATE], wire[EventCode.INCOMPLETE], wire["blocks"]) == (2, 0, 5)
     assert all(type(k) is str for k in wire)
     assert ProcessingCounters.parse(wire) == c
-    got = ProcessingCounters.parse({"incomplete": 3, "problems": 1, "not_a_code": 4})
+    got = ProcessingCounters.parse({str(EventCode.INCOMPLETE): 3, "problems": 1, "not_a_code": 4})
     assert dict(got.problems) == {**dict.fromkeys((*SYNC_PROBLEMS, EventCode.PROCESSING_ERROR), 0), EventCode.INCOMPLETE: 3}
 
 

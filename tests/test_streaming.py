@@ -269,7 +269,7 @@ def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env,
     assert p.poll() is None, f"acquire ended (exit {p.poll()}) before {out} was seen past 1 MB: no Ctrl-C to send"
     p.send_signal(signal.SIGINT)  # what Ctrl-C at the terminal sends
     _, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130 and "interrupted" in stderr  # 128 + SIGINT, as a shell reports it
+    assert p.returncode == 130 and "interrupted by the operator" in stderr  # 128 + SIGINT, as a shell reports it
     info = inspect(out)
     assert not info.cut
     rf = info.topics[topics.rf(session, "A")]

@@ -20,8 +20,10 @@ import pytest
 
 pytest.importorskip("foxglove", reason="foxglove-sdk is needed for the /viz topics")
 
+from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings.frame import decode, encode  # noqa: E402
 from recordings.viz import VIZ_TOPICS, VizMessage, rotation_quaternion, viz_messages  # noqa: E402
+from recordings.vocabulary import Level
 
 STAMP_NS = 1_765_000_000_123_456_789
 SESSION = "s1"
@@ -350,7 +352,7 @@ def test_a_volume_without_localizations_gives_an_empty_cloud():
 # --- events -> logs ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("level, log_level", [("info", "INFO"), ("warning", "WARNING"), ("error", "ERROR")])
+@pytest.mark.parametrize("level, log_level", [(Level.INFO, "INFO"), (Level.WARNING, "WARNING"), (Level.ERROR, "ERROR")])
 def test_event_level_maps_to_the_foxglove_log_level(level, log_level):
     msgs = viz_messages(frame("event", level=level, code="usb_stall", message="endpoint 0x81 stalled"))
     assert [m.topic for m in msgs] == ["/viz/log", "/viz/events"]
@@ -363,7 +365,7 @@ def test_event_level_maps_to_the_foxglove_log_level(level, log_level):
 
 
 def test_event_from_a_node_is_logged_under_the_node_name():
-    log, _ = parse(viz_messages(frame("event", level="info", code="c", message="m", node="beamformer"))[0])
+    log, _ = parse(viz_messages(frame("event", level=Level.INFO, code="c", message="m", node="beamformer"))[0])
     assert log["name"] == "beamformer"
 
 
@@ -392,24 +394,31 @@ def test_rf_and_config_frames_have_no_view():
 
 def test_a_status_is_json_with_its_node_state_counters_and_rates():
     counters, rates = {"frames": 12, "held_seq:ulaop/s1/rf/A": 11}, {"hz": 2.5}
-    (m,) = viz_messages(frame("status", node="recorder", state="running", counters=counters, rates=rates))
+    (m,) = viz_messages(frame("status", node="recorder", state=NodeState.RUNNING, counters=counters, rates=rates))
     assert (m.topic, m.schema.name, m.schema.encoding, m.encoding) == ("/viz/status", "ulaop.Status", "jsonschema", "json")
     body = json.loads(m.data)
-    assert body == {"stamp_ns": STAMP_NS, "node": "recorder", "state": "running", "counters": counters, "rates": rates}
+    assert body == {"stamp_ns": STAMP_NS, "node": "recorder", "state": NodeState.RUNNING, "counters": counters, "rates": rates}
     schema = json.loads(m.schema.data)
     assert set(schema["required"]) <= set(body) and schema["properties"]["counters"]["additionalProperties"] == {"type": "number"}
 
 
 def test_an_event_is_json_too_with_its_extra_keys_as_details():
-    f = frame("event", level="error", code="recording_failed", message="disk full", node="recorder", file="/x.mcap", frames=7)
+    f = frame("event", level=Level.ERROR, code=EventCode.RECORDING_FAILED, message="disk full", node="recorder", file="/x.mcap", frames=7)
     log, events = viz_messages(f)
     assert log.topic == "/viz/log" and (events.topic, events.schema.name, events.encoding) == ("/viz/events", "ulaop.Event", "json")
-    assert json.loads(events.data) == {"stamp_ns": STAMP_NS, "level": "error", "code": "recording_failed", "message": "disk full", "node": "recorder", "details": {"file": "/x.mcap", "frames": 7}}
+    assert json.loads(events.data) == {
+        "stamp_ns": STAMP_NS,
+        "level": Level.ERROR,
+        "code": EventCode.RECORDING_FAILED,
+        "message": "disk full",
+        "node": "recorder",
+        "details": {"file": "/x.mcap", "frames": 7},
+    }
 
 
 def test_a_status_whose_counters_are_not_numbers_makes_no_view():
     with pytest.raises(ValueError, match="counters"):
-        viz_messages(frame("status", node="n", state="running", counters={"frames": "many"}, rates={}))
+        viz_messages(frame("status", node="n", state=NodeState.RUNNING, counters={"frames": "many"}, rates={}))
 
 
 def test_the_bmode_volume_is_a_voxel_grid_in_z_y_x_order_at_its_place_in_the_probe_frame():
@@ -444,8 +453,8 @@ def test_every_message_is_on_a_declared_viz_topic_with_its_schema_and_the_frame_
         frame("motion", volume=1, matrix=pose_matrix(np.eye(3), [0, 0, 0]), stage="two-stage", quality=1.0),
         frame("truth", np.zeros((1, 5), np.float32), volume=1, matrix=pose_matrix(np.eye(3), [0, 0, 0])),
         frame("loc", np.zeros((1, 7), np.float32), volume=1),
-        frame("event", level="info", code="c", message="m"),
-        frame("status", node="n", state="running", counters={"a": 1}, rates={"b": 1.0}),
+        frame("event", level=Level.INFO, code="c", message="m"),
+        frame("status", node="n", state=NodeState.RUNNING, counters={"a": 1}, rates={"b": 1.0}),
     ]
     seen = set()
     for f in frames:

@@ -21,6 +21,7 @@ import os
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, fields
+from enum import StrEnum
 from pathlib import Path
 from typing import IO
 
@@ -33,7 +34,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 
 from recordings import topics as topic_names
-from recordings.frame import FrameError, decode, peek_header
+from recordings.frame import FrameError, crc32, decode, peek_header
 from recordings.mcap_writer import McapWriter, check_writer_args
 from recordings.record_file import open_record_file
 from recordings.vocabulary import FrameKind
@@ -42,6 +43,9 @@ MiB = 1024 * 1024
 
 _RECORD_PREFIX = struct.Struct("<BQ")  # every MCAP record starts with opcode u8, length u64
 _MAGIC_SIZE = len(MCAP0_MAGIC)
+_DATA_END = struct.Struct("<BQI")  # opcode, length 4, data section CRC
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length 20, summary start, summary offset start, summary CRC
+_CRC_BLOCK = 16 * MiB
 
 # What the mcap library raises on bytes that are not what it expects: its own errors, short
 # reads turned into struct.error, bad UTF-8 (ValueError), lz4's RuntimeError, zstd's error,
@@ -390,6 +394,66 @@ def _records(path, f: IO[bytes], open_chunks: bool = True) -> Iterator:
         position = end
 
 
+def _data_end(f: IO[bytes]) -> tuple[int, int] | None:
+    """The data end record of a complete file: (its offset, the CRC it stores), or None.
+
+    It is right before the summary (the footer's ``summary_start``; the footer itself
+    when there is no summary); failing that, it is found by walking the records' prefixes.
+    """
+    size = _size(f)
+    footer_at = size - _MAGIC_SIZE - _FOOTER.size
+    f.seek(footer_at)
+    opcode, length, summary_start, _, _ = _FOOTER.unpack(f.read(_FOOTER.size))
+    if opcode == Opcode.FOOTER and length == _FOOTER.size - _RECORD_PREFIX.size:
+        at = (summary_start or footer_at) - _DATA_END.size
+        if _MAGIC_SIZE <= at <= footer_at - _DATA_END.size:
+            f.seek(at)
+            opcode, length, crc = _DATA_END.unpack(f.read(_DATA_END.size))
+            if opcode == Opcode.DATA_END and length == _DATA_END.size - _RECORD_PREFIX.size:
+                return at, crc
+    at = _MAGIC_SIZE
+    while at + _DATA_END.size <= footer_at:
+        f.seek(at)
+        opcode, length = _RECORD_PREFIX.unpack(f.read(_RECORD_PREFIX.size))
+        if opcode == Opcode.DATA_END and length >= _DATA_END.size - _RECORD_PREFIX.size:
+            return at, struct.unpack("<I", f.read(4))[0]
+        if opcode == _ZERO_OPCODE:
+            return None
+        at += _RECORD_PREFIX.size + length
+    return None
+
+
+class DataCrc(StrEnum):
+    """What :func:`inspect` finds of the data end record's CRC (``RecordingInfo.data_crc``)."""
+
+    OK = "ok"
+    NOT_STORED = "not stored"  # 0: the writer did not compute it (MCAP allows it)
+    MISMATCH = "mismatch"  # bytes before the data end changed after the file was written
+    NO_DATA_END = "no data end"  # no data end record found (the file does not follow MCAP)
+
+
+def _check_data_crc(path) -> tuple[DataCrc, int | None, int | None]:
+    """(outcome, stored CRC, CRC read) of a complete file's data section: its bytes from
+    the first up to the data end record, read in large blocks."""
+    with _open(path) as f:
+        found = _data_end(f)
+        if found is None:
+            return DataCrc.NO_DATA_END, None, None
+        end, stored = found
+        if stored == 0:
+            return DataCrc.NOT_STORED, 0, None
+        f.seek(0)
+        block = memoryview(bytearray(min(_CRC_BLOCK, end)))
+        crc = done = 0
+        while done < end:
+            n = f.readinto(block[: end - done])
+            if not n:
+                raise RecordingError(f"{path}: ends at byte {done} while its data section was read (changed meanwhile?)")
+            crc = crc32(block[:n], crc)
+            done += n
+    return (DataCrc.OK if crc == stored else DataCrc.MISMATCH), stored, crc
+
+
 def _scanned_messages(path, f: IO[bytes], topics: set[str] | None) -> Iterator[tuple[Channel, Message]]:
     """Messages in file order from :func:`_records`, with their channels."""
     channels: dict[int, Channel] = {}
@@ -561,6 +625,10 @@ class RecordingInfo:
     config : the session config, from the metadata record or else from the first
         ``config`` frame; None if neither is there. ``config_source`` says which.
     cut : the file has no summary (see :func:`is_cut`).
+    data_crc : the data end record's CRC-32 of the bytes before it, checked by
+        :func:`inspect` (:class:`DataCrc`); None when not checked (a cut file, or
+        :func:`summarize`). ``data_crc_stored``, ``data_crc_read``: the stored and the
+        computed value, where there are.
     """
 
     path: str
@@ -572,6 +640,9 @@ class RecordingInfo:
     start_ns: int | None
     end_ns: int | None
     checked: bool = True  # every frame read and its CRC checked (False: from the summary)
+    data_crc: DataCrc | None = None
+    data_crc_stored: int | None = None
+    data_crc_read: int | None = None
 
     @property
     def duration_s(self) -> float:
@@ -678,7 +749,8 @@ def inspect(path) -> RecordingInfo:
     """Read a whole recording and tally it per topic (counts, times, losses, bad frames).
 
     Every frame is decoded with its CRC checked, so this reads and checksums all the data
-    (``ulaop info --check``; :func:`summarize` answers from the summary at once).
+    (``ulaop info --check``; :func:`summarize` answers from the summary at once); so is,
+    in a file that is not cut, the data section, against the data end record's CRC.
 
     Raises
     ------
@@ -701,7 +773,10 @@ def inspect(path) -> RecordingInfo:
     config, source = metadata.get("config"), "metadata" if metadata else None
     if config is None and tally.config is not None:
         config, source = tally.config, "config frame"
-    return _info(path, topics, config, source, metadata, cut, checked=True)
+    info = _info(path, topics, config, source, metadata, cut, checked=True)
+    if not cut:
+        info.data_crc, info.data_crc_stored, info.data_crc_read = _check_data_crc(path)
+    return info
 
 
 def summarize(path) -> RecordingInfo | None:
@@ -791,6 +866,16 @@ def _config_summary(config) -> str:
     return ", ".join(f"{name} {'?' if value is None else value}" for name, value in fields)
 
 
+def _data_crc_text(info: RecordingInfo) -> str:
+    if info.data_crc == DataCrc.OK:
+        return f"ok (0x{info.data_crc_read:08x})"
+    if info.data_crc == DataCrc.MISMATCH:
+        return f"MISMATCH: stored 0x{info.data_crc_stored:08x}, read 0x{info.data_crc_read:08x}: bytes changed after the file was written"
+    if info.data_crc == DataCrc.NOT_STORED:
+        return "not stored (0 in the data end record: written by another program), not checked"
+    return "no data end record found, not checked"
+
+
 def format_info(info: RecordingInfo) -> str:
     """A readable multi-line report of :func:`inspect`'s result (``ulaop info``)."""
     lines = [
@@ -817,6 +902,8 @@ def format_info(info: RecordingInfo) -> str:
         lines.append("losses: none")
     if not info.checked:
         lines.append("frames: not read (the summary's tally); `ulaop info --check` reads every frame and checks its CRC and seq")
+    if info.data_crc is not None:
+        lines.append(f"data section CRC: {_data_crc_text(info)}")
     if info.cut:
         lines.append("cut: recording ends without a summary (crash or full disk); `ulaop repair` rewrites it")
     return "\n".join(lines)

@@ -12,6 +12,12 @@ compressed. Every record other than the chunk
 (header, schemas, channels, metadata, indexes, statistics, footer) is serialized by the
 ``mcap`` library's own record classes, so the layout is the library's.
 
+The data end record carries the CRC-32 of every byte before it, leading magic included
+(the value the ``mcap`` library's stream reader checks). It is kept as the file is
+written: a chunk of uncompressed records adds its records' CRC, already known (see
+above), with ``crc32_combine``; only small things (record heads, message indexes,
+compressed bodies, the other records) are read for it.
+
 The output is a file object with ``write``, ``writev`` and ``tell`` that writes each
 call whole or not at all (:class:`recordings.mcap_io._RecordFile`), so a file cut by a
 full disk ends on a complete record.
@@ -120,6 +126,7 @@ class McapWriter:
         self._compression = "" if compression == "none" else compression
         self._chunk_size = chunk_size
         self._chunk = _Chunk()
+        self._crc = 0  # CRC-32 of the bytes written so far, up to the data end record
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
         self._chunk_indexes: list[ChunkIndex] = []
@@ -130,17 +137,32 @@ class McapWriter:
             chunk_count=0, message_start_time=0, message_end_time=0, channel_message_counts=defaultdict(int),
         )  # fmt: skip
 
+    def _write(self, *groups: tuple[list, int | None]) -> None:
+        """Write the groups' buffers to the output in one call and fold them into the data
+        section's CRC. A group is (buffers, crc): ``crc``, where not None, is the CRC-32 of
+        the buffers joined (a chunk's records), combined in instead of read again."""
+        self._out.writev([b for buffers, _ in groups for b in buffers])
+        crc = self._crc  # updated once written: a write that failed wrote nothing
+        for buffers, known in groups:
+            combined = None if known is None else crc32_combine(crc, known, sum(len(b) for b in buffers))
+            if combined is not None:
+                crc = combined
+            else:
+                for b in buffers:
+                    crc = crc32(b, crc)
+        self._crc = crc
+
     def _write_record(self, record) -> tuple[int, int]:
         """One record outside any chunk: (offset, length)."""
         builder = RecordBuilder()
         record.write(builder)
         data = builder.end()
         offset = self._out.tell()
-        self._out.write(data)
+        self._write(([data], None))
         return offset, len(data)
 
     def start(self, profile: str = "", library: str = "") -> None:
-        self._out.write(MCAP0_MAGIC)
+        self._write(([MCAP0_MAGIC], None))
         self._write_record(Header(profile=profile, library=library))
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -204,7 +226,7 @@ class McapWriter:
             offsets[channel_id] = index_start + len(indexes)
             array = b"".join(_INDEX_ENTRY.pack(t, o) for t, o in entries)
             indexes += struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(array), channel_id, len(array)) + array
-        self._out.writev([head, *body, indexes])
+        self._write(([head], None), (body, None if compression else crc), ([indexes], None))
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=chunk.start, message_end_time=chunk.end, chunk_start_offset=start,
@@ -219,7 +241,7 @@ class McapWriter:
         """The last chunk, the data end, the summary (schemas, channels, statistics,
         chunk, attachment and metadata indexes, summary offsets), the footer."""
         self.flush()
-        self._write_record(DataEnd(data_section_crc=0))  # 0: not computed (MCAP allows it)
+        self._write_record(DataEnd(data_section_crc=self._crc))
         summary_start = self._out.tell()
         builder = RecordBuilder()
         offsets = []

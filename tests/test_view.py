@@ -1,26 +1,29 @@
-"""The live view through a real WebSocket client speaking the Foxglove protocol.
+"""The live view through a real WebSocket client speaking the Foxglove protocol
+(``tests/foxglove_client.py``, subprotocol ``foxglove.sdk.v1``).
 
 A recorded quick session (processed live, so it holds volumes, motion and events) is
-replayed into ``ulaop view``; a ``websockets`` client connects as Foxglove does
-(subprotocol ``foxglove.sdk.v1``), finds every ``/viz`` topic advertised, subscribes,
-and must receive exactly the ``/viz`` messages the recorder wrote for the same frames.
+replayed into ``ulaop view``: the client finds every ``/viz`` topic advertised, subscribes,
+and must receive exactly the ``/viz`` messages the recorder wrote for the same frames. An
+``acquire --view`` session is watched live the same way: its volumes reach the client,
+stamped with their time in the session.
 """
 
 from __future__ import annotations
 
-import json
-import struct
+import re
 import subprocess
 import time
 
-from websockets.sync import client as websockets_sync
+import foxglove
 
+from recordings import frame, topics
 from recordings.mcap_io import iter_frames
-from recordings.viz import LOG, MIP_XY, POSE, VIZ_TOPICS
+from recordings.viz import LOG, MIP_XY, MIP_XZ, MIP_YZ, POSE, VIZ_TOPICS, VOLUME
+from recordings.vocabulary import FrameKind
+from tests.foxglove_client import FoxgloveClient
 from tests.nodes import free_endpoint, session_config, ulaop
 
-SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 speaks (the successor of foxglove.websocket.v1)
-MESSAGE_DATA = 0x01  # server -> client binary opcode: u32 subscription id, u64 log time, payload
+VOLUME_VIEWS = (MIP_XZ, MIP_YZ, MIP_XY, VOLUME)  # the /viz topics a volume frame makes
 
 
 def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env, session):
@@ -37,28 +40,11 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
     view = ulaop("view", "--session", session, "--port", "0", "--listen", ep, env=env)
     try:
         port = int(view.wait_for_line(r"ws://127\.0\.0\.1:(\d+)", 60).group(1))
-        with websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=30) as ws:
-            assert ws.subprotocol == SUBPROTOCOL
-            channels = {}
-            deadline = time.monotonic() + 30
-            while set(channels) < set(VIZ_TOPICS) and time.monotonic() < deadline:
-                msg = json.loads(ws.recv(timeout=30))
-                if msg["op"] == "advertise":
-                    channels.update({c["topic"]: c for c in msg["channels"]})
-            assert set(VIZ_TOPICS) <= set(channels), sorted(channels)
+        with FoxgloveClient(f"ws://127.0.0.1:{port}") as fg:
+            assert fg.subprotocol == "foxglove.sdk.v1"
+            channels = fg.wait_for_channels(VIZ_TOPICS)
             assert channels[MIP_XY]["schemaName"] == "foxglove.RawImage" and channels[MIP_XY]["encoding"] == "protobuf"
-            wanted = {1: MIP_XY, 2: POSE, 3: LOG}
-            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": k, "channelId": channels[t]["id"]} for k, t in wanted.items()]}))
-            # The server takes a client's requests in order and answers this one (it has no
-            # parameters capability) with a status: once that is back, so is the subscription.
-            ws.send(json.dumps({"op": "getParameters", "parameterNames": [], "id": "after-subscribe"}))
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline:
-                msg = ws.recv(timeout=30)
-                if isinstance(msg, str) and json.loads(msg)["op"] == "status":
-                    break
-            else:
-                raise AssertionError("the view server did not answer the request sent after the subscription")
+            fg.subscribe([MIP_XY, POSE, LOG])
 
             replay = ulaop("replay", str(rec), "--rate", "1", "--connect", ep, env=env)
             assert replay.wait(timeout=120) == 0, replay.stderr
@@ -67,30 +53,79 @@ def test_a_foxglove_client_sees_the_live_views_the_recording_holds(tmp_path, env
             def complete() -> bool:  # the view's own events come too: counted per topic, not in all
                 return all(len(got.get(t, [])) >= len(recorded[t]) for t in (MIP_XY, POSE)) and set(recorded.get(LOG, [])) <= set(got.get(LOG, []))
 
-            deadline = time.monotonic() + 30
-            while not complete() and time.monotonic() < deadline:
-                try:
-                    msg = ws.recv(timeout=5)
-                except TimeoutError:
-                    continue
-                if isinstance(msg, bytes) and msg[0] == MESSAGE_DATA:
-                    sub_id, _log_time = struct.unpack_from("<IQ", msg, 1)
-                    got.setdefault(wanted[sub_id], []).append(msg[13:])
+            for m in fg.messages(timeout_s=30):
+                got.setdefault(m.topic, []).append(m.payload)
+                if complete():
+                    break
         for topic in (MIP_XY, POSE):
             assert got.get(topic) == recorded[topic], topic  # byte for byte, in order
         # events: the view's own and the replayed ones may interleave; every recorded one came
         assert set(recorded.get(LOG, [])) <= set(got.get(LOG, []))
     finally:
-        view.send_signal(2)
         try:
-            view.wait(timeout=30)
+            view.stop(timeout=30)
         except subprocess.TimeoutExpired:
             view.kill()
     assert view.returncode == 0
 
 
 def test_acquire_with_view_serves_the_session_and_ends_cleanly(tmp_path, env, session):
-    p = ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(tmp_path / "v.mcap"), "--view", "0", "--listen", free_endpoint(), env=env)
-    stdout, stderr = p.communicate(timeout=180)
-    assert p.returncode == 0, stderr
-    assert f"view of session {session!r}: ws://127.0.0.1:" in stdout
+    """A client that connects when ``acquire --view`` prints the view's address receives the
+    session's volumes (their MIP images and voxel grids), each logged at the ``stamp_ns`` of
+    its volume frame: after that volume's last trigger (the processing node stamps a volume
+    when it publishes it), before the client took it in. The view's end closes the
+    connection, and the session then ends cleanly."""
+    start_ns = time.time_ns()
+    rec = tmp_path / "v.mcap"
+    p = ulaop("acquire", str(session_config(tmp_path, session)), "--out", str(rec), "--view", "0", "--listen", free_endpoint(), env=env)
+    # The view serves before it joins the session, and acquire starts the drivers only once
+    # the view and the processing node are up: a client that subscribes now is in time.
+    port = p.wait_for_line(rf"view of session {re.escape(repr(session))}: ws://127\.0\.0\.1:(\d+)", 180).group(1)
+    with FoxgloveClient(f"ws://127.0.0.1:{port}") as fg:
+        fg.subscribe(VOLUME_VIEWS)
+        got = fg.collect(timeout_s=180)  # until the session's end stops the view
+    assert p.wait(timeout=180) == 0, p.stderr
+    assert MIP_XY in {m.topic for m in got}, f"no {MIP_XY} message reached the client: {got}"
+    last_trigger = _last_trigger_of_volume_stamps(rec, session)
+    for m in got:
+        assert m.log_time_ns in last_trigger, f"{m}: its log time is no volume's stamp_ns"
+        assert start_ns <= last_trigger[m.log_time_ns] <= m.log_time_ns <= m.receive_time_ns, m
+
+
+def test_the_client_follows_channels_that_come_and_go():
+    """The client against a bare foxglove-sdk server, for what the view's fixed channels do
+    not exercise: a topic subscribed to before its channel exists is subscribed when the
+    channel is advertised, its messages come with their log time, and an unadvertised
+    channel is forgotten (a new one of the same topic is subscribed again)."""
+    start_ns = time.time_ns()
+    context = foxglove.Context()
+    server = foxglove.start_server(name="test", host="127.0.0.1", port=0, context=context)
+    try:
+        with FoxgloveClient(f"ws://127.0.0.1:{server.port}", timeout_s=10) as fg:
+            assert fg.subprotocol == "foxglove.sdk.v1" and fg.channels == {}
+            fg.subscribe(["/late"], timeout_s=10)
+            for n in range(2):
+                channel = foxglove.Channel("/late", message_encoding="json", context=context)
+                fg.wait_for_channels(["/late"], timeout_s=10)
+                channel.log(f'{{"n": {n}}}'.encode(), log_time=1_000 + n)
+                (m,) = fg.collect(until=lambda got: len(got) >= 1, timeout_s=10)
+                assert (m.topic, m.log_time_ns, m.payload) == ("/late", 1_000 + n, f'{{"n": {n}}}'.encode())
+                assert m.receive_time_ns >= start_ns
+                channel.close()
+                fg.wait_until(lambda: not fg.channels, 10, "the channel's unadvertise")
+    finally:
+        server.stop()
+
+
+def _last_trigger_of_volume_stamps(rec, session: str) -> dict[int, int]:
+    """``{volume frame's stamp_ns: the last trigger_ns of that volume's rf blocks}`` of a
+    recording (both units' blocks of a volume share their trigger times, SPEC section 4.5)."""
+    volume_stamps: dict[int, int] = {}  # stamp_ns -> volume
+    last_trigger: dict[int, int] = {}  # volume -> last trigger_ns
+    for m in iter_frames(rec, [topics.volume(session, mode) for mode in ("bmode", "iq")] + [topics.rf(session, unit) for unit in ("A", "B")]):
+        h = frame.peek_header(m.data)
+        if h["kind"] == FrameKind.VOLUME:
+            volume_stamps[h["stamp_ns"]] = h["volume"]
+        else:
+            last_trigger[h["volume"]] = max(last_trigger.get(h["volume"], 0), *h["trigger_ns"])
+    return {stamp: last_trigger[v] for stamp, v in volume_stamps.items()}

@@ -28,6 +28,7 @@ from typing import TypeVar
 from acquisition.config import builtin_config_path
 from acquisition.runtime.network import open_session
 from acquisition.runtime.node import live_nodes
+from acquisition.runtime.signals import FINISH
 from acquisition.runtime.status import Counters
 from recordings import frame, topics
 
@@ -155,8 +156,13 @@ class Node:
         return self.stdout, self.stderr
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
-        """SIGINT (what Ctrl-C sends: a node closes its file and leaves), then wait."""
-        self.send_signal(signal.SIGINT)
+        """The orchestrator's finish (a node closes its file and leaves, exit 0), then wait."""
+        self.send_signal(FINISH)
+        return self.wait(timeout)
+
+    def interrupt(self, sig: int = signal.SIGINT, timeout: float = STOP_TIMEOUT_S) -> int:
+        """A stopping signal, as an operator or a service manager sends it, then wait."""
+        self.send_signal(sig)
         return self.wait(timeout)
 
     def wait_for_line(self, pattern: str, timeout_s: float, stream: str = "stdout") -> re.Match:
@@ -202,7 +208,7 @@ def reap_nodes() -> None:
         node = _started.pop()
         if node.poll() is None:
             try:
-                node.stop(timeout=30.0)
+                node.interrupt(signal.SIGINT, timeout=30.0)
             except subprocess.TimeoutExpired:
                 node.kill()
                 node.wait(timeout=10.0)

@@ -631,10 +631,12 @@ def test_ulaop_info_reads_the_summary_and_check_reads_every_frame(tmp_path):
     path.write_bytes(bytes(data))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     quick, full = (subprocess.run([sys.executable, "-m", "acquisition.cli", "info", str(path), *extra], capture_output=True, text=True, env=env, timeout=60) for extra in ([], ["--check"]))
-    assert quick.returncode == full.returncode == 0
+    assert quick.returncode == 0, quick.stderr
+    assert full.returncode == 2  # the byte also breaks the data section's CRC: a corrupt file
+    assert full.stderr.startswith(f"error: {path}: the data section's CRC-32 is ") and full.stderr.count("\n") == 1
     row = lambda out: next(line.split() for line in out.splitlines() if line.startswith(topics.rf(SESSION, "A")))  # noqa: E731
     assert row(quick.stdout)[1:5] == ["rf", "4", "1", "-"] and "info --check" in quick.stdout
-    assert row(full.stdout)[1:5] == ["rf", "4", "1", "1"] and "1 bad" in full.stdout
+    assert row(full.stdout)[1:5] == ["rf", "4", "1", "1"] and "1 bad" in full.stdout and "data section CRC: MISMATCH" in full.stdout
 
 
 def test_no_summary_for_a_cut_file_or_one_without_a_sound_tally(tmp_path):

@@ -9,7 +9,6 @@ as the sync cable joins two real units.) Skipped where namespaces cannot be made
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import uuid
@@ -17,6 +16,7 @@ import uuid
 import pytest
 
 from acquisition.config import load_config
+from acquisition.runtime.signals import FINISH
 from recordings import frame, topics
 from recordings.mcap_io import inspect, iter_frames
 from tests.nodes import SessionWatch, session_config, ulaop
@@ -85,10 +85,10 @@ def test_drivers_processing_and_recorder_on_four_hosts(tmp_path, lab, env, sessi
         for d in drivers:
             _, err = d.communicate(timeout=180)
             assert d.returncode == 0, err
-        processing.send_signal(signal.SIGINT)
+        processing.send_signal(FINISH)
         p_out, p_err = processing.communicate(timeout=180)
         assert processing.returncode == 0, p_err
-        recorder.send_signal(signal.SIGINT)
+        recorder.send_signal(FINISH)
         _, r_err = recorder.communicate(timeout=120)
         assert recorder.returncode == 0, r_err
     finally:

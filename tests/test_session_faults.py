@@ -202,7 +202,9 @@ def test_killing_acquire_leaves_no_node_running_and_the_recording_closed(tmp_pat
 
 
 def test_a_second_acquire_of_a_running_session_is_refused_and_the_first_goes_on(tmp_path, env, session, monkeypatch):
-    config = slow_config(tmp_path, session, processing=False, volumes=24)
+    # 6 s of streaming: the second acquire must find the first still running even when it
+    # takes seconds to start on a loaded machine (at 20 Hz the first had ended, seen once)
+    config = slow_config(tmp_path, session, prf_hz=4.0, processing=False, volumes=24)
     rendered(config, env, monkeypatch)
     ep = free_endpoint()
     first = ulaop("acquire", str(config), "--out", str(tmp_path / "first.mcap"), "--listen", ep, env=env)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from acquisition.config import load_config, processing_grid
+from acquisition.runtime.signals import FINISH
 from acquisition.runtime.status import DriverCounters, ProcessingCounters, RecorderCounters
 from acquisition.runtime.vocabulary import EventCode
 from acquisition.session.simulation import render
@@ -269,7 +270,7 @@ def test_ctrl_c_stops_acquire_cleanly_and_the_recording_is_closed(tmp_path, env,
     assert p.poll() is None, f"acquire ended (exit {p.poll()}) before {out} was seen past 1 MB: no Ctrl-C to send"
     p.send_signal(signal.SIGINT)  # what Ctrl-C at the terminal sends
     _, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130 and "interrupted by the operator" in stderr  # 128 + SIGINT, as a shell reports it
+    assert p.returncode == 130 and "interrupted by SIGINT; the recording is closed" in stderr  # 128 + SIGINT, as a shell reports it
     info = inspect(out)
     assert not info.cut
     rf = info.topics[topics.rf(session, "A")]
@@ -339,13 +340,13 @@ def test_processing_node_reprocesses_a_raw_replay_with_the_config_it_asked_the_r
         assert rep.wait(timeout=120) == 0, rep.stderr
         # --raw: the recorded processing node's status is not replayed, so this is the new node's
         wait_until(lambda: watch.counters("processing", ProcessingCounters).assembled >= 6, 60, "the processing node to pair all 6 volumes")
-    node.send_signal(signal.SIGINT)
+    node.send_signal(FINISH)  # as acquire ends it
     stdout, stderr = node.communicate(timeout=120)
     assert node.returncode == 0, stderr
     assert "of 6 volumes processed" in stdout  # every volume paired, processed or skipped
     if not recorded:
         return
-    recorder.send_signal(signal.SIGINT)
+    recorder.send_signal(FINISH)
     assert recorder.wait(timeout=60) == 0, recorder.stderr
     processed = int(re.search(r"(\d+) of 6 volumes processed", stdout).group(1))
     info = inspect(out)

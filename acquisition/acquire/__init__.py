@@ -21,6 +21,7 @@ refuses to start while nodes of the same session name are alive on the network.
 from __future__ import annotations
 
 import logging
+import signal
 import subprocess
 import sys
 import threading
@@ -36,6 +37,7 @@ from acquisition.runtime.network import open_session, reachable
 from acquisition.runtime.node import Node
 from acquisition.runtime.parent_watch import child_env
 from acquisition.runtime.progress import Progress
+from acquisition.runtime.signals import Signalled, signals_deferred
 from acquisition.runtime.status import AcquireCounters
 from acquisition.runtime.vocabulary import EventCode
 from recordings.storage import check_fits
@@ -111,6 +113,7 @@ def run_acquire(
 
         sync = default_sync_path(cfg, run)
         failure: tuple[EventCode, str] | None = None  # (event code, message)
+        stopped_by: signal.Signals | None = None  # the signal that interrupted the session
         complete = False  # every volume acquired: the processing node may take them all in
         try:
             failure = _start_consumers(children, watch, cfg, config_path, out, view_port)
@@ -122,18 +125,21 @@ def run_acquire(
                 complete = failure is None
             if failure is not None:
                 node.event(*failure)
-        except KeyboardInterrupt:
-            node.event(EventCode.INTERRUPTED, "acquisition interrupted by the operator")
-            failure = (EventCode.INTERRUPTED, "interrupted by the operator; the recording is closed")
+        except KeyboardInterrupt as exc:
+            stopped_by = exc.signal if isinstance(exc, Signalled) else signal.SIGINT
+            node.event(EventCode.INTERRUPTED, f"acquisition interrupted by {stopped_by.name}", signal=stopped_by.name)
         finally:
-            _finish(node, children, watch, complete)
-            for s in subs:
-                s.undeclare()
-            node.close()
-            sync.unlink(missing_ok=True)
-            summary(out, watch, cfg.name)
+            with signals_deferred():
+                _finish(node, children, watch, complete)
+                for s in subs:
+                    s.undeclare()
+                node.close()
+                sync.unlink(missing_ok=True)
+                summary(out, watch, cfg.name)
+    if stopped_by is not None:
+        raise Interrupted(f"interrupted by {stopped_by.name}; the recording is closed", stopped_by)
     if failure is not None:
-        raise (Interrupted if failure[0] == EventCode.INTERRUPTED else RunFailure)(failure[1])
+        raise RunFailure(failure[1])
     return 0
 
 

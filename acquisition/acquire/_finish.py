@@ -13,6 +13,7 @@ from pathlib import Path
 from acquisition.acquire._timing import DRAIN_TIMEOUT_S, FAILED_FINISH_S, FINAL_STATES, FINAL_STATUS_WAIT_S, PROCESSING_FINISH_S, RECORDER_QUIET_S, RECORDER_STALE_END_S
 from acquisition.acquire._watch import SessionWatch
 from acquisition.runtime.node import Node
+from acquisition.runtime.signals import FINISH
 from acquisition.runtime.status import DriverCounters, ProcessingCounters, RecorderCounters
 from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import topics
@@ -23,13 +24,13 @@ log = logging.getLogger(__name__)
 def stop_drivers(procs: dict) -> None:
     for name, p in procs.items():
         if name.startswith("driver") and p.poll() is None:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(FINISH)
     for name, p in procs.items():
         if name.startswith("driver"):
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within 10 s of its SIGINT: killed", name)
+                log.warning("%s did not stop within 10 s of its finish signal: killed", name)
                 p.kill()
 
 
@@ -48,7 +49,7 @@ def finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionW
             if taken.blocks + taken.bad_frame >= sent:
                 break
             time.sleep(0.1)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(FINISH)
         limit = PROCESSING_FINISH_S if complete else FAILED_FINISH_S
         try:
             proc.wait(timeout=limit)
@@ -66,7 +67,7 @@ def finish_processing(node: Node, proc: subprocess.Popen | None, watch: SessionW
 
 def finish_view(proc: subprocess.Popen | None) -> None:
     if proc is not None and proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(FINISH)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
@@ -99,7 +100,7 @@ def finish_recorder(proc: subprocess.Popen | None, watch: SessionWatch, node: No
         if time.monotonic() - watch.heard.get("recorder", 0.0) > RECORDER_STALE_END_S:
             break  # hung: it gets the signal, then is killed
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(FINISH)
     try:
         proc.wait(timeout=60)
     except subprocess.TimeoutExpired:

@@ -1,7 +1,7 @@
 """The ``ulaop`` command (SPEC section 8).
 
 Exit codes: 0 success, 2 bad input (usage, config, unreadable or corrupt file), 1 failure
-at run time. Errors are one line on stderr starting ``error:``; ``--debug`` adds the
+at run time, 128 + n stopped by signal n (SIGINT, SIGTERM, SIGHUP: 130, 143, 129). Errors are one line on stderr starting ``error:``; ``--debug`` adds the
 traceback. ``--log-level`` shows the nodes' diagnostics (Python ``logging`` on stderr,
 below the user-facing lines, which do not change); ``RUST_LOG`` turns on zenoh's own log,
 which zenoh writes to stdout.
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import traceback
 
@@ -20,6 +21,7 @@ from acquisition.cli import _session_verbs as session
 from acquisition.config import ConfigError, resolve_config
 from acquisition.runtime.errors import Interrupted, RunFailure, UsageError
 from acquisition.runtime.network import NetworkError
+from acquisition.runtime.signals import Signalled, interrupt_on_signals
 from acquisition.runtime.version import software_version
 from drivers.unit.interface import UnitError
 from recordings.frame import FrameError
@@ -28,10 +30,9 @@ from recordings.storage import DiskSpaceError
 
 __all__ = ["build_parser", "main"]
 
-BAD_INPUT, RUNTIME_FAILURE, INTERRUPTED = 2, 1, 130  # 130: 128 + SIGINT, as a shell reports Ctrl-C
-
-
-BROKEN_PIPE = 141  # 128 + SIGPIPE
+BAD_INPUT, RUNTIME_FAILURE = 2, 1
+SIGNALLED = 128  # + the signal's number, as a shell reports a process a signal ended
+BROKEN_PIPE = SIGNALLED + signal.SIGPIPE
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 # the verbs in the order of `ulaop --help`
@@ -82,8 +83,10 @@ def _set_up_logging(level: str) -> None:
 
 def _outcome(exc: BaseException, verb: str) -> tuple[int, str]:
     """The exit code and the one error line of a verb that raised ``exc``."""
-    if isinstance(exc, (Interrupted, KeyboardInterrupt)):
-        return INTERRUPTED, str(exc) or "interrupted"
+    if isinstance(exc, (Interrupted, Signalled)):
+        return SIGNALLED + exc.signal, str(exc)
+    if isinstance(exc, KeyboardInterrupt):
+        return SIGNALLED + signal.SIGINT, "interrupted"
     if isinstance(exc, (ConfigError, DiskSpaceError, FrameError, NetworkError, RecordingError, UsageError)):
         return BAD_INPUT, str(exc)
     if isinstance(exc, (RunFailure, UnitError)):
@@ -101,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse prints its own usage line
         return BAD_INPUT if exc.code else 0
     _set_up_logging(args.log_level)
+    interrupt_on_signals()  # a node verb's own handling (acquisition.runtime.signals) replaces it
     try:
         if getattr(args, "config", None):
             args.config = str(resolve_config(args.config))

@@ -1,11 +1,8 @@
-"""What the verbs share: argument groups, checks of a path, signal handling, number formatting."""
+"""What the verbs share: argument groups, checks of a path, number formatting."""
 
 from __future__ import annotations
 
 import argparse
-import signal
-import socket
-import threading
 from pathlib import Path
 
 from acquisition.config import load_network
@@ -13,7 +10,6 @@ from acquisition.runtime.errors import UsageError
 
 CONFIG_HELP = "a session config (TOML file), or the name of a shipped one (ulaop configs lists them)"
 RECORDING_HELP = "an MCAP recording of a session"
-_SIGNAL_SOCKETS: list = []  # see until_signalled
 
 
 def si(value: float, unit: str) -> str:
@@ -21,32 +17,6 @@ def si(value: float, unit: str) -> str:
         if abs(value) >= factor or factor == 1e-6:
             return f"{value / factor:.3g} {prefix}{unit}"
     return f"{value:g} {unit}"
-
-
-def until_signalled() -> threading.Event:
-    """An event set by SIGINT or SIGTERM: nodes stop cleanly instead of dying mid-write.
-
-    The event is set by a thread that the signal wakes (through ``signal.set_wakeup_fd``),
-    not by the handler: a handler runs between two bytecodes of the main thread, and
-    ``Event.set`` there deadlocks when the main thread was inside ``stop.wait`` holding
-    the event's lock (seen: a driver that never ended after its orchestrator died)."""
-    from acquisition.runtime.parent_watch import tie_to_parent
-
-    stop = threading.Event()
-    woken, wakeup = socket.socketpair()
-    wakeup.setblocking(False)
-    signal.set_wakeup_fd(wakeup.fileno(), warn_on_full_buffer=False)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: None)  # the wakeup byte does the work
-
-    def on_signal() -> None:
-        woken.recv(1)
-        stop.set()
-
-    threading.Thread(target=on_signal, name="signals", daemon=True).start()
-    _SIGNAL_SOCKETS[:] = [woken, wakeup]  # the process's wakeup fd: kept open while it runs
-    tie_to_parent(stop)  # a node started by acquire ends with it
-    return stop
 
 
 def readable(path: str) -> None:

@@ -14,7 +14,6 @@ from acquisition.cli._common import (
     readable,
     recorder_wait_option,
     security,
-    until_signalled,
 )
 from acquisition.config import (
     load_calibration,
@@ -22,6 +21,7 @@ from acquisition.config import (
 )
 from acquisition.runtime.errors import UsageError
 from acquisition.runtime.priority import lower_node
+from acquisition.runtime.signals import until_signalled
 from acquisition.runtime.version import software_version
 
 CONFIG_WAIT_S = 30.0  # a live processing node waits this long for the session's config
@@ -46,7 +46,10 @@ def cmd_replay(args) -> int:
     rate = None if args.max else args.rate
     if rate is not None and rate <= 0:
         raise UsageError(f"--rate {rate}: must be positive")
-    return run_replay(Path(args.file), rate, args.session, args.listen, args.connect, until_signalled(), security(args), args.raw)
+    stop = until_signalled()
+    code = run_replay(Path(args.file), rate, args.session, args.listen, args.connect, stop, security(args), args.raw)
+    stop.raise_if_interrupted(f"replay of {args.file}")
+    return code
 
 
 def add_process(verb) -> None:
@@ -100,6 +103,7 @@ def cmd_process(args) -> int:
         if cfg is None:
             found = wait_for_config(z, args.session, CONFIG_WAIT_S, stop)
             if found is None and stop.is_set():
+                stop.raise_if_interrupted(f"process --session {args.session}: before the session's config arrived")
                 print(f"process --session {args.session}: stopped before the session's config arrived", file=sys.stderr)
                 return 0
             if found is None:
@@ -110,11 +114,12 @@ def cmd_process(args) -> int:
             while not stop.wait(0.2) and not node.node.failed.is_set():
                 pass
         finally:
-            node.stop()
+            node.stop(interrupted_by=stop.signal)
     if node.node.failure is not None:
         raise node.node.failure
     c = node.counters
     print(f"processing {cfg.name}: {c.processed} of {c.assembled} volumes processed, {c.skipped} skipped, {c.localizations} localizations")
+    stop.raise_if_interrupted(f"process --session {cfg.name}")
     return 0
 
 
@@ -184,15 +189,18 @@ def cmd_report(args) -> int:
 def add_info(verb) -> None:
     s = verb("info", "topics, counts, duration, config, losses of a recording")
     s.add_argument("file", help=RECORDING_HELP)
-    s.add_argument("--check", action="store_true", help="read every frame and check its CRC and seq (default: the summary's tally, at once; a cut file is always read)")
+    s.add_argument("--check", action="store_true", help="read every frame and check its CRC and seq, and the data section's CRC (default: the summary's tally, at once; a cut file is always read)")
     s.set_defaults(run=cmd_info)
 
 
 def cmd_info(args) -> int:
-    from recordings.mcap_io import format_info, recording_info
+    from recordings.mcap_io import DataCrc, RecordingError, format_info, recording_info
 
     readable(args.file)
-    print(format_info(recording_info(Path(args.file), args.check)))
+    info = recording_info(Path(args.file), args.check)
+    print(format_info(info))
+    if info.data_crc == DataCrc.MISMATCH:
+        raise RecordingError(f"{args.file}: the data section's CRC-32 is 0x{info.data_crc_read:08x}, its data end record says 0x{info.data_crc_stored:08x}: the file changed after it was written")
     return 0
 
 

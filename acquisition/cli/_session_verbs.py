@@ -16,7 +16,6 @@ from acquisition.cli._common import (
     recorder_wait_option,
     security,
     si,
-    until_signalled,
 )
 from acquisition.config import (
     COMPRESSIONS,
@@ -30,6 +29,7 @@ from acquisition.config import (
 )
 from acquisition.runtime.errors import UsageError
 from acquisition.runtime.priority import lower_node
+from acquisition.runtime.signals import until_signalled
 from drivers.unit.settings import Backend
 from recordings.storage import check_fits, free_bytes
 
@@ -118,7 +118,9 @@ def cmd_driver(args) -> int:
 
     cfg = load_config(args.config)
     stop = until_signalled()
-    return run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop, security(args, cfg), args.run_id)
+    code = run_driver(cfg, args.unit, args.listen, args.connect, Path(args.sync) if args.sync else None, args.volumes, stop, security(args, cfg), args.run_id)
+    stop.raise_if_interrupted(f"driver {args.unit}: the unit is stopped")
+    return code
 
 
 def add_record(verb) -> None:
@@ -146,10 +148,11 @@ def cmd_record(args) -> int:
             while not stop.wait(0.2) and not rec.failed.is_set():
                 pass
         finally:
-            rec.stop()
+            rec.stop(stop.signal)
     if rec.node.failure is not None:
         raise rec.node.failure
     print(f"{out}: {sum(rec.counts().values())} frames recorded")
+    stop.raise_if_interrupted(f"record: {out} is closed")
     return 0
 
 
@@ -194,7 +197,10 @@ def cmd_view(args) -> int:
     from acquisition.nodes.view_node import run_view
 
     lower_node(args.nice)
-    return run_view(args.session, args.host, args.port, args.listen, args.connect, until_signalled(), security(args), args.run_id, args.recorder_wait)
+    stop = until_signalled()
+    code = run_view(args.session, args.host, args.port, args.listen, args.connect, stop, security(args), args.run_id, args.recorder_wait)
+    stop.raise_if_interrupted(f"view of session {args.session!r}")
+    return code
 
 
 def add_demo(verb) -> None:

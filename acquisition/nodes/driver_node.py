@@ -24,6 +24,7 @@ from acquisition.nodes.control import DriverControl
 from acquisition.runtime import messages
 from acquisition.runtime.network import open_session
 from acquisition.runtime.node import Node, query_config
+from acquisition.runtime.signals import Stop
 from acquisition.runtime.status import DriverCounters
 from acquisition.runtime.vocabulary import EventCode, NodeState
 from drivers.unit.interface import BlockCorrupt, DeviceLost, UnitDriver, UnitError, UnitFault, UnitStateError
@@ -77,14 +78,14 @@ def open_unit(cfg: SessionConfig, unit_name: str, sync_path: Path) -> tuple[Unit
 
 
 def run_driver(
-    cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: threading.Event | None = None, security=None, run: str | None = None
+    cfg: SessionConfig, unit_name: str, listen=(), connect=(), sync_path: Path | None = None, volumes: int | None = None, stop: Stop | None = None, security=None, run: str | None = None
 ) -> int:
     """Run one unit for the session; returns 0 when it is done. A unit lost, faulted or in
     error raises its UnitError after the node's ``error`` event (exit 1).
 
     ``run``: the acquisition run (``acquire`` gives one). Without it the master starts a
     new run and the slave joins the master's, from the config it serves."""
-    stop = stop or threading.Event()
+    stop = stop or Stop()
     volumes = volumes or cfg.volumes
     session_cfg = dataclasses.replace(cfg, volumes=volumes)
     unit_settings = cfg.unit(unit_name)
@@ -115,6 +116,8 @@ def run_driver(
             node.state = NodeState.RUNNING
             code = _stream(driver, node, cfg, unit_settings.is_master, rendered, volumes, stop)
             node.wait_delivered(node.last_sent(sent), stop, NO_RECORDER_LINGER_S, DRAIN_TIMEOUT_S)
+            if stop.signal is not None:  # at any point of the session, the drain included
+                node.interrupted(stop.signal, f"unit {unit_name} stopped after {node.counters.blocks} block(s)")
             return code
         except UnitError as exc:
             node.state = NodeState.FAULT
@@ -158,7 +161,7 @@ def _start_master(driver: UnitDriver, node: Node, stop: threading.Event) -> None
             time.sleep(0.01)
 
 
-def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool, rendered, volumes: int, stop: threading.Event) -> int:
+def _stream(driver: UnitDriver, node: Node, cfg: SessionConfig, is_master: bool, rendered, volumes: int, stop: Stop) -> int:
     rf_key = topics.rf(cfg.name, driver.name)
     truth_key = topics.truth(cfg.name)
     t_start = time.monotonic()

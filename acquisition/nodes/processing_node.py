@@ -19,6 +19,7 @@ ensemble, and leaves once the recorders have written its frames.
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 import time
 from collections import deque
@@ -252,9 +253,12 @@ class ProcessingNode:
         self.node.rates["assembled_volumes_per_s"] = self.counters.assembled / elapsed
         self.node.publish_status()
 
-    def stop(self, stop: threading.Event | None = None) -> None:
+    def stop(self, stop: threading.Event | None = None, interrupted_by: signal.Signals | None = None) -> None:
         """Finish the queued volumes and the last ensemble, wait for the recorders (until
-        ``stop`` is set, or a timeout), close."""
+        ``stop`` is set, or a timeout), close; ``interrupted_by``: the signal that ended
+        the node, told in an event first."""
+        if interrupted_by is not None:
+            self.node.interrupted(interrupted_by, "the queued volumes are finished")
         for sub in self._subs:
             sub.undeclare()
         for p in self.sync.flush():

@@ -33,6 +33,7 @@ import errno
 import json
 import logging
 import queue
+import signal
 import threading
 import time
 from collections import Counter, deque
@@ -299,10 +300,10 @@ class Recorder:
             self._flushed_at = now
         while self._syncing and self._syncing[0][0] <= self.writer.synced:
             self._hold(self._syncing.popleft()[1])
-        signal = self._disk.update(self.writer.bytes_written, now)
-        if signal is DiskSignal.LOW:
+        disk = self._disk.update(self.writer.bytes_written, now)
+        if disk is DiskSignal.LOW:
             self.node.event(EventCode.DISK_LOW, self._disk.describe())
-        elif signal is DiskSignal.STOP:
+        elif disk is DiskSignal.STOP:
             self._end(f"the disk is nearly full ({self._disk.describe()})")
             return
         self._report()
@@ -366,8 +367,11 @@ class Recorder:
     def counts(self) -> dict[str, int]:
         return dict(self.stats.frames)
 
-    def stop(self) -> None:
-        """Drain what was received, close the file (a valid, indexed MCAP)."""
+    def stop(self, interrupted_by: signal.Signals | None = None) -> None:
+        """Drain what was received, close the file (a valid, indexed MCAP); with
+        ``interrupted_by``, the signal that ended the recording, in an event in the file."""
+        if interrupted_by is not None:
+            self.node.interrupted(interrupted_by, f"the recording {self.out} is closed")
         self._unsubscribe()
         with self._rx_lock:  # a callback still in flight has queued its frame
             pass

@@ -20,6 +20,7 @@ from acquisition.config import UNIT_NAMES
 from acquisition.runtime.errors import RunFailure
 from acquisition.runtime.network import open_session
 from acquisition.runtime.node import Node, live_nodes
+from acquisition.runtime.signals import Stop
 from acquisition.runtime.status import ReplayCounters
 from acquisition.runtime.vocabulary import NodeState
 from recordings import frame, topics
@@ -31,9 +32,9 @@ DELIVERY_TIMEOUT_S = 120.0
 SUBSCRIBER_WAIT_S = 30.0  # for a consumer to come up and its subscription to reach the new publisher (a node starting on a loaded host takes seconds)
 
 
-def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: threading.Event | None = None, security=None, raw: bool = False) -> int:
+def run_replay(path: Path, rate: float | None, new_session: str | None = None, listen=(), connect=(), stop: Stop | None = None, security=None, raw: bool = False) -> int:
     """Replay ``path``; ``raw``: only what the acquisition made (``recordings.replay.acquired``)."""
-    stop = stop or threading.Event()
+    stop = stop or Stop()
     recorded, config, run = _session_config_and_run(path)
     session = new_session or recorded
     if config is not None and new_session:
@@ -72,6 +73,8 @@ def run_replay(path: Path, rate: float | None, new_session: str | None = None, l
             # Large frames live in this process's shared memory until the consumers take them.
             failed = node.wait_delivered(last, stop, NO_CONSUMER_LINGER_S, DELIVERY_TIMEOUT_S)
             node.state = NodeState.STOPPED if not stop.is_set() else NodeState.INTERRUPTED
+            if stop.signal is not None:
+                node.interrupted(stop.signal, f"{sent} frames of {path} replayed")
         finally:
             queryable.undeclare()
             node.close()

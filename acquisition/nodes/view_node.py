@@ -17,6 +17,7 @@ import foxglove
 
 from acquisition.runtime.network import open_session, received_bytes
 from acquisition.runtime.node import Node
+from acquisition.runtime.signals import Stop
 from acquisition.runtime.status import ViewCounters
 from acquisition.runtime.vocabulary import EventCode, NodeState
 from recordings import frame, topics
@@ -85,12 +86,12 @@ def run_view(
     port: int = DEFAULT_PORT,
     listen=(),
     connect=(),
-    stop: threading.Event | None = None,
+    stop: Stop | None = None,
     security=None,
     run: str | None = None,
     recorder_wait_s: float = RECORDER_WAIT_S,
 ) -> int:
-    stop = stop or threading.Event()
+    stop = stop or Stop()
     view = ViewServer(host, port, f"ulaop {session}")
     print(f"view of session {session!r}: ws://{host}:{view.port} (open it in Foxglove: Open connection > Foxglove WebSocket)", flush=True)
     with open_session(listen, connect, security) as z:
@@ -107,7 +108,9 @@ def run_view(
         finally:
             for s in subs:
                 s.undeclare()
-            node.state = NodeState.STOPPED
+            node.state = NodeState.STOPPED if stop.signal is None else NodeState.INTERRUPTED
+            if stop.signal is not None:
+                node.interrupted(stop.signal, "the view is closed")
             node.close()
             view.stop()
     return 0

@@ -1,11 +1,13 @@
 """The errors the ``ulaop`` command turns into exit codes (SPEC section 8).
 
 :class:`UsageError` is bad input (exit 2); :class:`RunFailure` a failure at run time
-(exit 1); :class:`Interrupted` the operator's Ctrl-C (exit 130). Either way the command
-prints one ``error:`` line with the message.
+(exit 1); :class:`Interrupted` a stop by a signal (exit 128 + its number: 130 for Ctrl-C,
+143 for SIGTERM). Either way the command prints one ``error:`` line with the message.
 """
 
 from __future__ import annotations
+
+import signal
 
 
 class UsageError(ValueError):
@@ -17,4 +19,9 @@ class RunFailure(RuntimeError):
 
 
 class Interrupted(RunFailure):
-    """The operator stopped a session (Ctrl-C): exit 130, what was recorded is kept."""
+    """A signal stopped the verb (Ctrl-C, SIGTERM, SIGHUP): exit 128 + ``signal``, what
+    was recorded is kept."""
+
+    def __init__(self, message: str, signal_: signal.Signals = signal.SIGINT) -> None:
+        super().__init__(message)
+        self.signal = signal_

@@ -19,6 +19,7 @@ node's main loop watches to end with exit 1 and a closed file.
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 import time
 
@@ -197,6 +198,11 @@ class Node:
         if self.on_own_event is not None:
             self.on_own_event(data)
         return data
+
+    def interrupted(self, by: signal.Signals, detail: str) -> None:
+        """The ``interrupted`` event of a node that signal ``by`` stopped (SPEC section 8.3);
+        ``detail``: what it did about it."""
+        self.event(EventCode.INTERRUPTED, f"{self.name}: interrupted by {by.name}; {detail}", signal=by.name)
 
     def report(self, code: EventCode, reason: str, message: str) -> None:
         """A throttled event: at most one per (code, reason) per THROTTLE_PERIOD_S; the next

@@ -1,10 +1,11 @@
 """The ``ulaop`` command (SPEC section 8).
 
 Exit codes: 0 success, 2 bad input (usage, config, unreadable or corrupt file), 1 failure
-at run time, 128 + n stopped by signal n (SIGINT, SIGTERM, SIGHUP: 130, 143, 129). Errors are one line on stderr starting ``error:``; ``--debug`` adds the
-traceback. ``--log-level`` shows the nodes' diagnostics (Python ``logging`` on stderr,
-below the user-facing lines, which do not change); ``RUST_LOG`` turns on zenoh's own log,
-which zenoh writes to stdout.
+at run time, 128 + n stopped by signal n (SIGINT 130, SIGTERM 143, SIGHUP 129). Errors
+are one line on stderr starting ``error:``; ``--debug`` adds the traceback.
+``--log-level`` shows the nodes' diagnostics (Python ``logging`` on stderr, below the
+user-facing lines, which do not change); ``RUST_LOG`` turns on zenoh's own log, which
+zenoh writes to stdout.
 """
 
 from __future__ import annotations

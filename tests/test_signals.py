@@ -80,9 +80,12 @@ def test_every_node_verb_ends_on_its_signal_with_its_event_and_exit_code(tmp_pat
         watch.wait_alive({"processing", "view"})
         wait_until(lambda: watch.counters("recorder", RecorderCounters).held_seq[topics.rf(session, "A")] >= 2, 120, "3 blocks of unit A recorded")
 
-        stops = {"driver-A": (drivers["A"], signal.SIGTERM), "driver-B": (drivers["B"], signal.SIGHUP), "processing": (processing, signal.SIGTERM), "view": (view, signal.SIGHUP)}
-        for name, (node, sig) in stops.items():
+        # all at once: a slave whose master has stopped ends by itself (its unit sees no
+        # triggers), a session runs out of volumes: a signal sent late would find it gone
+        stops = {"driver-B": (drivers["B"], signal.SIGHUP), "driver-A": (drivers["A"], signal.SIGTERM), "processing": (processing, signal.SIGTERM), "view": (view, signal.SIGHUP)}
+        for node, sig in stops.values():
             node.send_signal(sig)
+        for name, (node, sig) in stops.items():
             _, stderr = node.communicate(timeout=60)
             assert node.returncode == 128 + sig, f"{name}: {stderr}"
             (line,) = error_lines(stderr)

@@ -103,9 +103,19 @@ class _Chunk:
         """CRC-32 of the records: a part whose CRC is known is combined in, not read."""
         crc = 0
         for part, known in zip(self.records(), [*self.crcs, None]):
-            combined = crc32_combine(crc, known, len(part)) if known is not None else None
-            crc = combined if combined is not None else crc32(part, crc)
+            crc = _folded(crc, (part,), known)
         return crc
+
+
+def _folded(crc: int, buffers, known: int | None) -> int:
+    """``crc`` carried over ``buffers`` joined: their CRC ``known`` combined in where it is
+    (and isal can), else the bytes read."""
+    combined = None if known is None else crc32_combine(crc, known, sum(len(b) for b in buffers))
+    if combined is not None:
+        return combined
+    for b in buffers:
+        crc = crc32(b, crc)
+    return crc
 
 
 class McapWriter:
@@ -144,12 +154,7 @@ class McapWriter:
         self._out.writev([b for buffers, _ in groups for b in buffers])
         crc = self._crc  # updated once written: a write that failed wrote nothing
         for buffers, known in groups:
-            combined = None if known is None else crc32_combine(crc, known, sum(len(b) for b in buffers))
-            if combined is not None:
-                crc = combined
-            else:
-                for b in buffers:
-                    crc = crc32(b, crc)
+            crc = _folded(crc, buffers, known)
         self._crc = crc
 
     def _write_record(self, record) -> tuple[int, int]:
